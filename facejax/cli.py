@@ -1,0 +1,75 @@
+"""The ``facejax`` command. The only module that sets global jax configuration.
+
+Each command group lives in its own module and registers itself with ``register(subparsers)``;
+its handler takes the parsed ``argparse.Namespace`` and returns an exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+# Command modules, each exposing register(subparsers). Imported lazily so `facejax --help`
+# stays fast and a broken optional module cannot take the whole CLI down.
+COMMAND_MODULES = (
+    "facejax.commands.face",
+    "facejax.neck.cli",
+)
+
+
+def _configure_jax() -> None:
+    # XLA:CPU in jax 0.10 can stall on deep kinematic chains with its fusion emitters and deadlock
+    # vmapped programs with the concurrency-optimised scheduler (measured, see README "Known issues").
+    flags = os.environ.get("XLA_FLAGS", "")
+    for flag in ("--xla_cpu_use_fusion_emitters=false",
+                 "--xla_cpu_enable_concurrency_optimized_scheduler=false"):
+        if flag.split("=")[0] not in flags:
+            flags += " " + flag
+    os.environ["XLA_FLAGS"] = flags.strip()
+    import warnings
+
+    warnings.filterwarnings("ignore", message=".*JAXopt.*")
+    warnings.filterwarnings("ignore", message=".*jaxopt.*")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="facejax",
+        description="Differentiable biomechanical face and neck simulator (JAX).",
+    )
+    from facejax import __version__
+
+    parser.add_argument("--version", action="version", version=f"facejax {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name == name:
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    _configure_jax()
+    from facejax.errors import FacejaxError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except FacejaxError as err:
+        print(f"facejax {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"facejax {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
