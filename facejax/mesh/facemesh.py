@@ -27,6 +27,11 @@ class FaceMesh:
       texture: (H, W, 3) uint8 RGB image addressed by ``uv`` (v = 0 is the image's bottom row).
       level: Loop-subdivision level of this surface (0 = base mesh).
       name: a short label for reports.
+      rims: rim name -> (k,) int64 vertex indices along the mouth slit and eye-opening rims,
+        ordered by increasing x with both corner vertices included. Keys (where the face has
+        them): ``eyelid_upper_l``, ``eyelid_lower_l``, ``eyelid_upper_r``, ``eyelid_lower_r``,
+        ``lip_upper``, ``lip_lower``. On a mesh whose mouth or eyes are closed the rims are the
+        lip / lid margins (shortest edge paths through the iBUG points).
     """
 
     vertices: np.ndarray
@@ -40,6 +45,7 @@ class FaceMesh:
     texture: np.ndarray
     level: int = 0
     name: str = "face"
+    rims: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     @property
     def nvert(self) -> int:
@@ -64,7 +70,7 @@ class FaceMesh:
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
     def bone_points(self) -> np.ndarray:
-        """(nvert, 3) skull surface points under each vertex (skin minus thickness along −normal)."""
+        """(nvert, 3) skull points under each vertex: skin minus thickness along the normal."""
         return self.vertices - self.thickness[:, None] * self.vertex_normals()
 
     def replace(self, **changes) -> FaceMesh:
