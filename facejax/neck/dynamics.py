@@ -447,11 +447,17 @@ def total_energy(model: NeckModel, q, qd):
     return kinetic_energy(model, q, qd) + gravity_energy(model, q) + passive_energy(model, q)
 
 
-def stability_limit(model: NeckModel) -> float:
-    """Largest stable time step of the undamped, linearised neck about q = 0 (s): 2/ω_max."""
+@eqx.filter_jit
+def _linearised(model: NeckModel):
     q = jnp.zeros(model.ndof, dtype=model.dt.dtype)
     mm, _ = mass_matrix_and_bias(model, q, q)
     k = jax.hessian(lambda qq: passive_energy(model, qq) + gravity_energy(model, qq))(q)
+    return mm, k
+
+
+def stability_limit(model: NeckModel) -> float:
+    """Largest stable time step of the undamped, linearised neck about q = 0 (s): 2/ω_max."""
+    mm, k = _linearised(model)
     ev = np.linalg.eigvals(np.linalg.solve(np.asarray(mm, float), np.asarray(k, float)))
     omega = float(np.sqrt(np.max(np.abs(ev))))
     return 2.0 / omega
