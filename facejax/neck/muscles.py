@@ -48,6 +48,9 @@ FMAX = {
     "sternomastoid": 300.0, "cleido_occipital": 90.0,
     "trapezius": (150.0, 200.0, 300.0, 528.0),
 }
+#: The suboccipital obliques (rotators of C0–C1 and C1–C2) are stronger than the rotatores
+#: lower down: they turn the head at the joint that carries half of the axial rotation.
+FMAX_SUBOCCIPITAL_ROTATOR = 60.0
 #: Default normalised fibre length in the default pose: on the ascending limb of f_L, so that
 #: co-contraction stiffens the joints (an antagonist pair then resists rotation).
 NEUTRAL_NORM_LENGTH = 0.9
@@ -215,6 +218,8 @@ def build_muscles(skel: Skeleton, neutral_norm_length: float = NEUTRAL_NORM_LENG
             side = name[-1]
             fmax.append(FMAX["trapezius"][trap_count[side]])
             trap_count[side] += 1
+        elif group == "rotator" and name.split("_")[1] in ("c0c1", "c1c2"):
+            fmax.append(FMAX_SUBOCCIPITAL_ROTATOR)
         else:
             fmax.append(FMAX[group])
         start = len(pb)

@@ -79,17 +79,18 @@ SKULL_SEMI_AXES = (0.100, 0.078, 0.115)
 
 # Passive intervertebral stiffness (N·m/rad) per level and hinge (flex, lat, axial). SCIENCE.md §5
 # after Mortensen et al. 2018: 4–28 N·m/rad, stiffer low in the neck: C7–C5 ≈ 27.5 / 13.75 / 27.5,
-# C2–skull ≈ 7.8 / 3.9 / 7.8; C4 and C3 levels interpolated. The middle value is read as lateral
-# bending (the softer axis).
+# C2–skull ≈ 7.8 / 3.9 / 7.8; C4 and C3 levels interpolated. The soft (halved) value is read as
+# axial rotation, the most compliant motion of the upper cervical spine, so columns here are
+# (flex, lat, axial) = (k, k, k/2).
 JOINT_STIFFNESS = np.array([
-    [27.5, 13.75, 27.5],   # C7–T1
-    [27.5, 13.75, 27.5],   # C6–C7
-    [27.5, 13.75, 27.5],   # C5–C6
-    [20.0, 10.0, 20.0],    # C4–C5
-    [14.0, 7.0, 14.0],     # C3–C4
-    [7.8, 3.9, 7.8],       # C2–C3
-    [7.8, 3.9, 7.8],       # C1–C2
-    [7.8, 3.9, 7.8],       # C0–C1
+    [27.5, 27.5, 13.75],   # C7–T1
+    [27.5, 27.5, 13.75],   # C6–C7
+    [27.5, 27.5, 13.75],   # C5–C6
+    [20.0, 20.0, 10.0],    # C4–C5
+    [14.0, 14.0, 7.0],     # C3–C4
+    [7.8, 7.8, 3.9],       # C2–C3
+    [7.8, 7.8, 3.9],       # C1–C2
+    [7.8, 7.8, 3.9],       # C0–C1
 ])
 # Damping ≈ 10% of stiffness, in N·m·s/rad (SCIENCE.md §5).
 DAMPING_RATIO = 0.1
