@@ -1,0 +1,218 @@
+"""The face model: a pytree of topology and parameters, its state and controls, and its forces.
+
+``FaceModel`` holds integer topology (spring endpoints, prism nodes) and every physical
+parameter as float arrays, so gradients can be taken with respect to any float leaf.
+Forces are assembled from stages, each a pure function of (model, positions, velocities,
+controls): tissue elasticity and volume preservation, skull contact, gravity, external loads,
+damping. Muscles join as one more stage.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from facejax.mesh.facemesh import FaceMesh
+from facejax.tissue import forces as tf
+from facejax.tissue.lattice import NLAYER, PRISM_TETS, Lattice, TissueParams, build_lattice
+
+
+class FaceModel(eqx.Module):
+    """Static topology + differentiable parameters of the face's tissue lattice (SI units).
+
+    Free nodes: ``nfree = NLAYER * nvert``, outermost (skin) first; node ``l * nvert + v`` lies
+    in node surface ``l`` under surface vertex ``v``. Bone nodes follow the free ones.
+    """
+
+    nvert: int = eqx.field(static=True)
+    nfree: int = eqx.field(static=True)
+    # topology (integer arrays)
+    spring_ij: jax.Array  # (nspring, 2)
+    prism_nodes: jax.Array  # (nprism, 6)
+    prism_layer: jax.Array  # (nprism,)
+    prism_tets: jax.Array  # (3, 4)
+    node_vertex: jax.Array  # (nfree,) column (surface vertex) of each free node
+    # parameters (float arrays)
+    spring_rest: jax.Array  # (nspring,) m
+    spring_k_unit: jax.Array  # (nspring, NLAYER) N/m per Pa of each layer's modulus
+    layer_modulus: jax.Array  # (NLAYER,) Pa
+    biphasic_strain: jax.Array  # () threshold strain
+    biphasic_ratio: jax.Array  # () stiffening ratio
+    biphasic_width: jax.Array  # () transition width (strain)
+    damping_time: jax.Array  # () s; spring damping γ = damping_time · k
+    mass_damping: jax.Array  # () 1/s; node drag −mass_damping · m · v
+    prism_rest_volume: jax.Array  # (nprism,) m³
+    volume_modulus_ratio: jax.Array  # () κ / layer modulus
+    node_mass: jax.Array  # (nfree,) kg
+    rest: jax.Array  # (nfree, 3) m, rest positions of the free nodes
+    bone_rest: jax.Array  # (nvert, 3) m, bone surface at jaw closed
+    bone_normal_rest: jax.Array  # (nvert, 3)
+    mandible: jax.Array  # (nvert,) weight of each bone point on the mandible
+    hinge: jax.Array  # (2, 3) m, hinge-axis ends (left, right)
+    contact_k: jax.Array  # (nfree,) N/m skull-contact penalty stiffness
+    contact_margin: jax.Array  # (nfree,) m, height above bone where the penalty starts
+    gravity: jax.Array  # (3,) m/s²
+
+    @property
+    def nnode(self) -> int:
+        return self.nfree + self.nvert
+
+    def spring_k(self) -> jax.Array:
+        """(nspring,) small-strain stiffness, N/m, from the layer moduli."""
+        return self.spring_k_unit @ self.layer_modulus
+
+
+class Controls(eqx.Module):
+    """Inputs that drive the face over time (arguments, not state).
+
+    external: (nfree, 3) N, external force on each free node.
+    jaw: () rad, mandible rotation about the hinge axis (positive opens the mouth).
+    """
+
+    external: jax.Array
+    jaw: jax.Array
+
+    @staticmethod
+    def zeros(model: FaceModel, dtype=None) -> Controls:
+        dtype = dtype or model.rest.dtype
+        return Controls(external=jnp.zeros((model.nfree, 3), dtype), jaw=jnp.zeros((), dtype))
+
+
+class FaceState(eqx.Module):
+    """x, v: (nfree, 3) positions (m) and velocities (m/s) of the free nodes; t: () time, s."""
+
+    x: jax.Array
+    v: jax.Array
+    t: jax.Array
+
+    @staticmethod
+    def rest(model: FaceModel) -> FaceState:
+        return FaceState(x=model.rest, v=jnp.zeros_like(model.rest),
+                         t=jnp.zeros((), model.rest.dtype))
+
+
+def build_face_model(face: FaceMesh, params: TissueParams = TissueParams(),
+                     lattice: Lattice | None = None, dtype=np.float32) -> FaceModel:
+    """Assemble a :class:`FaceModel` from a face surface (host side, numpy → jax arrays)."""
+    lat = lattice if lattice is not None else build_lattice(face, params)
+    nv, nfree = lat.nvert, lat.nfree
+    modulus = np.asarray(params.layer_modulus, np.float64)
+    k = lat.spring_k_unit @ modulus
+    node_k = np.zeros(nfree + nv)
+    np.add.at(node_k, lat.spring_ij.ravel(), np.repeat(k, 2))
+    margin = 0.15 * lat.node_depth
+
+    def f(a):
+        return jnp.asarray(np.asarray(a, np.float64), dtype)
+
+    def i(a):
+        return jnp.asarray(a, jnp.int32)
+
+    return FaceModel(
+        nvert=nv, nfree=nfree, spring_ij=i(lat.spring_ij), prism_nodes=i(lat.prism_nodes),
+        prism_layer=i(lat.prism_layer), prism_tets=i(PRISM_TETS), node_vertex=i(lat.node_vertex),
+        spring_rest=f(lat.spring_rest), spring_k_unit=f(lat.spring_k_unit), layer_modulus=f(modulus),
+        biphasic_strain=f(params.biphasic_strain), biphasic_ratio=f(params.biphasic_ratio),
+        biphasic_width=f(params.biphasic_width), damping_time=f(params.damping_time),
+        mass_damping=f(params.mass_damping),
+        prism_rest_volume=f(lat.prism_volume), volume_modulus_ratio=f(params.volume_modulus_ratio),
+        node_mass=f(lat.node_mass), rest=f(lat.rest[:nfree]), bone_rest=f(lat.rest[nfree:]),
+        bone_normal_rest=f(lat.bone_normal), mandible=f(face.mandible), hinge=f(face.hinge),
+        contact_k=f(params.contact_stiffness_ratio * node_k[:nfree]), contact_margin=f(margin),
+        gravity=f(params.gravity),
+    )
+
+
+# ----------------------------------------------------------------------------- stages
+
+
+def rotate_about_axis(p, origin, axis, angle):
+    """Rodrigues rotation of points ``p (..., 3)`` about a unit ``axis`` through ``origin``."""
+    r = p - origin
+    c, s = jnp.cos(angle)[..., None], jnp.sin(angle)[..., None]
+    along = jnp.sum(r * axis, axis=-1, keepdims=True) * axis
+    return origin + r * c + jnp.cross(axis, r) * s + along * (1.0 - c)
+
+
+def bone_pose(model: FaceModel, jaw: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Bone points and normals (nvert, 3) with the mandible rotated by ``jaw`` radians."""
+    left, right = model.hinge[0], model.hinge[1]
+    axis = (left - right) / tf.safe_norm(left - right)
+    angle = jaw * model.mandible
+    origin = 0.5 * (left + right)
+    points = rotate_about_axis(model.bone_rest, origin, axis, angle)
+    normals = rotate_about_axis(model.bone_normal_rest, jnp.zeros(3, points.dtype), axis, angle)
+    return points, normals
+
+
+def all_nodes(model: FaceModel, x: jax.Array, bone: jax.Array) -> jax.Array:
+    """(nnode, 3) free nodes followed by bone nodes, the index space of springs and prisms."""
+    return jnp.concatenate([x, bone], axis=0)
+
+
+def tissue_energy(model: FaceModel, x: jax.Array, bone: jax.Array) -> jax.Array:
+    """Elastic spring energy + volume-preservation energy of the lattice, J."""
+    xa = all_nodes(model, x, bone)
+    e_spring = tf.spring_energy(xa, model.spring_ij, model.spring_rest, model.spring_k(),
+                                model.biphasic_strain, model.biphasic_ratio, model.biphasic_width)
+    kappa = model.volume_modulus_ratio * model.layer_modulus[model.prism_layer]
+    e_volume = tf.volume_energy(xa, model.prism_nodes, model.prism_tets, model.prism_rest_volume,
+                                kappa)
+    return e_spring + e_volume
+
+
+def potential_energy(model: FaceModel, x: jax.Array, controls: Controls) -> jax.Array:
+    """Total potential Π(x): tissue + skull contact + gravity + external load, J.
+
+    Every conservative stage adds its energy here; −∇Π is the conservative force.
+    """
+    bone, normal = bone_pose(model, controls.jaw)
+    e = tissue_energy(model, x, bone)
+    e = e + tf.skull_contact_energy(x, bone, normal, model.node_vertex, model.contact_k,
+                                    model.contact_margin)
+    e = e - jnp.sum(model.node_mass[:, None] * model.gravity * x)
+    return e - jnp.sum(controls.external * x)
+
+
+def conservative_force(model: FaceModel, x: jax.Array, controls: Controls) -> jax.Array:
+    """(nfree, 3) N: −∇Π."""
+    return -jax.grad(potential_energy, argnums=1)(model, x, controls)
+
+
+def damping_force(model: FaceModel, x: jax.Array, v: jax.Array, controls: Controls) -> jax.Array:
+    """(nfree, 3) N: Kelvin–Voigt damping along the springs plus mass-proportional drag."""
+    bone, _ = bone_pose(model, controls.jaw)
+    xa = all_nodes(model, x, bone)
+    va = jnp.concatenate([v, jnp.zeros_like(bone)], axis=0)
+    gamma = model.damping_time * model.spring_k()
+    f = tf.spring_damping_force(xa, va, model.spring_ij, gamma, model.nnode)[: model.nfree]
+    return f - model.mass_damping * model.node_mass[:, None] * v
+
+
+def total_force(model: FaceModel, state: FaceState, controls: Controls) -> jax.Array:
+    """(nfree, 3) N: the sum of all force stages acting on the free nodes."""
+    return (conservative_force(model, state.x, controls)
+            + damping_force(model, state.x, state.v, controls))
+
+
+def kinetic_energy(model: FaceModel, state: FaceState) -> jax.Array:
+    return 0.5 * jnp.sum(model.node_mass[:, None] * state.v**2)
+
+
+def enforce_skull(model: FaceModel, state: FaceState, controls: Controls) -> FaceState:
+    """Constraint stage: no tissue node ends a step inside the bone."""
+    bone, normal = bone_pose(model, controls.jaw)
+    x, v = tf.project_out_of_skull(state.x, state.v, bone, normal, model.node_vertex)
+    return FaceState(x=x, v=v, t=state.t)
+
+
+def skin_positions(model: FaceModel, x: jax.Array) -> jax.Array:
+    """(nvert, 3) the epidermal surface (node surface 0) from free-node positions."""
+    return x[: model.nvert]
+
+
+def layer_positions(model: FaceModel, x: jax.Array) -> jax.Array:
+    """(NLAYER, nvert, 3) free nodes by node surface."""
+    return x.reshape(NLAYER, model.nvert, 3)

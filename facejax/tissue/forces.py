@@ -1,0 +1,96 @@
+"""Tissue energies and forces (jax, traced). Forces are −∇energy except damping, written directly.
+
+All functions take node positions ``x (nnode, 3)`` of every node — free nodes first, then bone —
+and topology/parameter arrays, and are safe at zero spring length (double-``where`` norms).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def safe_norm(d: jax.Array, axis: int = -1, eps: float = 1e-12) -> jax.Array:
+    """‖d‖ with a finite gradient at d = 0 (the double-``where`` trick of jax-md's safe_mask)."""
+    sq = jnp.sum(d * d, axis=axis)
+    ok = sq > eps * eps
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
+def softplus(x: jax.Array, width: float) -> jax.Array:
+    """A smooth max(x, 0) with transition ``width``: width · log(1 + exp(x / width))."""
+    return width * jax.nn.softplus(x / width)
+
+
+def biphasic_energy_density(strain, threshold, ratio, width):
+    """Energy per (k L²) of a biphasic spring: ½ s² + ½ (ratio − 1) softplus(s − s_t)².
+
+    The stiffness is k below the threshold strain and ``ratio · k`` beyond it in tension, with a
+    smooth transition: the idealised J-shaped curve of skin (Lee, Terzopoulos & Waters 1995).
+    """
+    over = softplus(strain - threshold, width)
+    return 0.5 * strain**2 + 0.5 * (ratio - 1.0) * over**2
+
+
+def spring_energy(x, spring_ij, spring_rest, spring_k, threshold, ratio, width):
+    """Σ k L² ψ(e / L) over springs; ``x (nnode, 3)``, ``spring_k (nspring,)`` N/m. Joules."""
+    d = x[spring_ij[:, 1]] - x[spring_ij[:, 0]]
+    strain = safe_norm(d) / spring_rest - 1.0
+    psi = biphasic_energy_density(strain, threshold, ratio, width)
+    return jnp.sum(spring_k * spring_rest**2 * psi)
+
+
+def spring_damping_force(x, v, spring_ij, spring_gamma, nnode):
+    """Viscous force γ ė along each spring (Kelvin–Voigt), scattered onto nodes. (nnode, 3) N."""
+    i, j = spring_ij[:, 0], spring_ij[:, 1]
+    d = x[j] - x[i]
+    length = safe_norm(d)
+    u = d / jnp.where(length > 0, length, 1.0)[:, None]
+    rate = jnp.sum((v[j] - v[i]) * u, axis=1)  # ė, m/s
+    f = (spring_gamma * rate)[:, None] * u  # pulls i toward j when the spring lengthens
+    return (jax.ops.segment_sum(f, i, nnode) - jax.ops.segment_sum(f, j, nnode))
+
+
+def prism_volume(x, prism_nodes, prism_tets):
+    """(nprism,) current volumes of prisms (see lattice.PRISM_TETS), m³."""
+    p = x[prism_nodes]
+    t = p[:, prism_tets]  # (nprism, 3, 4, 3)
+    e = t[..., 1:, :] - t[..., :1, :]
+    det = jnp.einsum("...i,...i->...", e[..., 0, :], jnp.cross(e[..., 1, :], e[..., 2, :]))
+    return -jnp.sum(det, axis=-1) / 6.0
+
+
+def volume_energy(x, prism_nodes, prism_tets, prism_rest_volume, prism_kappa):
+    """Volume preservation: Σ ½ κ V₀ (V / V₀ − 1)² over prisms (Lee et al. 1995). Joules."""
+    ratio = prism_volume(x, prism_nodes, prism_tets) / prism_rest_volume - 1.0
+    return jnp.sum(0.5 * prism_kappa * prism_rest_volume * ratio**2)
+
+
+def skull_contact_gap(x_free, bone_point, bone_normal, node_vertex):
+    """(nfree,) signed height of each free node above the bone plane of its column, m."""
+    return jnp.sum((x_free - bone_point[node_vertex]) * bone_normal[node_vertex], axis=1)
+
+
+def skull_contact_energy(x_free, bone_point, bone_normal, node_vertex, contact_k, margin):
+    """Penalty ½ k softplus(margin − gap)² that keeps tissue out of the bone. Joules.
+
+    The smooth penalty gives the implicit solver a well-defined Hessian; the exact
+    non-penetration is enforced after each step by :func:`project_out_of_skull`.
+    """
+    gap = skull_contact_gap(x_free, bone_point, bone_normal, node_vertex)
+    depth = softplus(margin - gap, 0.25 * margin)
+    return jnp.sum(0.5 * contact_k * depth**2)
+
+
+def project_out_of_skull(x_free, v_free, bone_point, bone_normal, node_vertex):
+    """Move nodes that crossed the bone back onto it and cancel their inward velocity.
+
+    Terzopoulos & Waters' non-interpenetration constraint, applied as a projection stage.
+    """
+    n = bone_normal[node_vertex]
+    gap = skull_contact_gap(x_free, bone_point, bone_normal, node_vertex)
+    inside = gap < 0
+    x_free = x_free - jnp.where(inside, gap, 0.0)[:, None] * n
+    vn = jnp.sum(v_free * n, axis=1)
+    v_free = v_free - jnp.where(inside & (vn < 0), vn, 0.0)[:, None] * n
+    return x_free, v_free

@@ -1,0 +1,227 @@
+"""Host-side build of the multilayer prism lattice under a facial surface (numpy, never traced).
+
+After Lee, Terzopoulos & Waters (SIGGRAPH 1995): each surface triangle is extruded inward along
+the vertex normals into a stack of triangular prisms. Node surfaces, outermost first:
+
+  0 epidermis (the surface vertices) · 1 dermis / fat boundary · 2 fascia (muscle layer) · 3 bone
+
+The three gaps between them are the dermis, the subcutaneous fat and the muscle layer. Springs run
+along the prism edges within each node surface, along the vertical edges and along both diagonals
+of every quadrilateral side face. Spring constants are fitted per prism so that the prism's
+small-strain stiffness matches a linear-elastic block of the layer's modulus (a non-negative
+least-squares fit in the spirit of Lloyd, Székely & Harders, IEEE TVCG 2007): the lattice then
+behaves the same at every subdivision level.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.optimize import nnls
+
+from facejax.errors import FacejaxError
+from facejax.mesh.facemesh import FaceMesh
+
+NLAYER = 3  # free node surfaces (epidermis, dermis/fat, fascia); the bone surface is the 4th
+LAYER_NAMES = ("dermis", "fat", "muscle")
+
+# Prism-local node order: top triangle (0, 1, 2), bottom triangle (3, 4, 5) below it.
+_PRISM_SPRINGS = np.array(
+    [(0, 1), (1, 2), (2, 0), (3, 4), (4, 5), (5, 3),  # in-surface edges, top then bottom
+     (0, 3), (1, 4), (2, 5),  # vertical edges
+     (0, 4), (1, 3), (1, 5), (2, 4), (2, 3), (0, 5)],  # side-face diagonals
+)
+# Three tetrahedra that fill a prism (for volumes); consistent with the diagonals above.
+PRISM_TETS = np.array([(0, 1, 2, 3), (1, 2, 3, 4), (2, 3, 4, 5)])
+
+
+@dataclasses.dataclass(frozen=True)
+class TissueParams:
+    """Physical parameters of the skin tissue (SI units). Defaults are documented estimates.
+
+    Moduli: SCIENCE.md §1 gives 1e4–1e6 Pa for skin and subcutis at small strain; the dermis is the
+    stiff end, subcutaneous fat the soft end, the muscle/SMAS layer between (Pailler-Mattei 2008,
+    Samani 2003 report ranges of this order).
+    """
+
+    layer_fractions: tuple[float, float] = (0.25, 0.65)  # depth of node surfaces 1, 2 / thickness
+    layer_modulus: tuple[float, float, float] = (1.0e5, 1.0e4, 3.0e4)  # Pa: dermis, fat, muscle
+    volume_modulus_ratio: float = 5.0  # volume-preservation modulus / layer modulus
+    biphasic_strain: float = 0.2  # strain where skin stiffens (SCIENCE §1: 15–30 %)
+    biphasic_ratio: float = 5.0  # stiffness past the threshold / small-strain stiffness
+    biphasic_width: float = 0.02  # strain width of the smooth transition
+    # Rayleigh damping C = mass_damping·M + damping_time·K: the spring term damps the stiff modes,
+    # the mass term the soft jiggle of the fat layer (ζ ≈ 0.2 at its ~50 Hz column-shear mode).
+    damping_time: float = 2.0e-4  # s: spring damping coefficient γ = damping_time · k
+    mass_damping: float = 60.0  # 1/s: drag −mass_damping · m · v on every free node
+    density: float = 1100.0  # kg/m³ (SCIENCE §1)
+    langer_anisotropy: float = 0.5  # in-surface springs along Langer's lines are (1 + this) stiffer
+    contact_stiffness_ratio: float = 50.0  # skull-contact penalty relative to the local column
+    gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)  # m/s², face frame (upright head)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Lattice:
+    """The tissue lattice as plain arrays. Node ``layer * nvert + v`` lies under surface vertex v.
+
+    Nodes of surfaces 0..2 are free (``nfree = 3 * nvert``); surface 3 is bone (``nvert`` nodes),
+    numbered after the free ones in ``rest`` and in the spring endpoint indices.
+
+    Attributes:
+      rest: (4 * nvert, 3) rest positions, m.
+      spring_ij: (nspring, 2) node index pairs.
+      spring_rest: (nspring,) rest lengths, m.
+      spring_k_unit: (nspring, NLAYER) stiffness per unit modulus of each layer, m (N/m per Pa).
+      spring_inplane: (nspring,) bool, spring lies within a node surface.
+      prism_nodes: (nprism, 6) node indices (top triangle, bottom triangle).
+      prism_layer: (nprism,) which gap (0 dermis, 1 fat, 2 muscle) each prism fills.
+      prism_volume: (nprism,) rest volumes, m³.
+      node_mass: (nfree,) lumped masses of the free nodes, kg.
+      node_vertex: (nfree,) surface vertex of each free node's column.
+      node_depth: (nfree,) rest distance of each free node above the bone, m.
+      bone_normal: (nvert, 3) outward unit normals of the bone surface.
+      fit_error: relative Frobenius error of the spring-stiffness fit, mean over prisms.
+    """
+
+    nvert: int
+    rest: np.ndarray
+    spring_ij: np.ndarray
+    spring_rest: np.ndarray
+    spring_k_unit: np.ndarray
+    spring_inplane: np.ndarray
+    prism_nodes: np.ndarray
+    prism_layer: np.ndarray
+    prism_volume: np.ndarray
+    node_mass: np.ndarray
+    node_vertex: np.ndarray
+    node_depth: np.ndarray
+    bone_normal: np.ndarray
+    fit_error: float
+
+    @property
+    def nfree(self) -> int:
+        return NLAYER * self.nvert
+
+    @property
+    def nspring(self) -> int:
+        return int(self.spring_ij.shape[0])
+
+    @property
+    def nprism(self) -> int:
+        return int(self.prism_nodes.shape[0])
+
+
+def prism_volumes(x: np.ndarray, prism_nodes: np.ndarray) -> np.ndarray:
+    """(nprism,) volumes of prisms whose top triangle is counter-clockwise seen from outside."""
+    p = x[prism_nodes]  # (nprism, 6, 3)
+    t = p[:, PRISM_TETS]  # (nprism, 3, 4, 3)
+    e = t[..., 1:, :] - t[..., :1, :]
+    # The bottom node lies inward of a CCW top triangle, so each tet's determinant is negative.
+    return -np.linalg.det(e).sum(axis=1) / 6.0
+
+
+def _isotropic_voigt(modulus: float = 1.0, poisson: float = 0.25) -> np.ndarray:
+    """6×6 Voigt stiffness; ν = 1/4 is the value a central-force spring network can represent."""
+    lam = modulus * poisson / ((1 + poisson) * (1 - 2 * poisson))
+    mu = modulus / (2 * (1 + poisson))
+    c = np.zeros((6, 6))
+    c[:3, :3] = lam
+    c[np.arange(3), np.arange(3)] += 2 * mu
+    c[np.arange(3, 6), np.arange(3, 6)] = mu
+    return c
+
+
+def _spring_voigt(d: np.ndarray) -> np.ndarray:
+    """(..., 6) vector m with spring elongation = L (m · ε_voigt) for a spring along d (unit)."""
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    return np.stack([x * x, y * y, z * z, y * z, x * z, x * y], axis=-1)
+
+
+def _fit_prism_springs(p: np.ndarray, volume: np.ndarray) -> tuple[np.ndarray, float]:
+    """Non-negative spring constants (nprism, 15) per unit modulus matching V·C for each prism."""
+    d = p[:, _PRISM_SPRINGS[:, 1]] - p[:, _PRISM_SPRINGS[:, 0]]  # (nprism, 15, 3)
+    length = np.linalg.norm(d, axis=-1)
+    m = _spring_voigt(d / length[..., None])
+    # Column s of the design matrix: the 21 upper-triangle entries of L_s² m_s m_sᵀ.
+    iu = np.triu_indices(6)
+    design = (length[..., None, None] ** 2 * m[..., :, None] * m[..., None, :])[:, :, iu[0], iu[1]]
+    design = np.transpose(design, (0, 2, 1))  # (nprism, 21, 15)
+    target = _isotropic_voigt()[iu]
+    k = np.empty((p.shape[0], _PRISM_SPRINGS.shape[0]))
+    err = np.empty(p.shape[0])
+    for n in range(p.shape[0]):
+        scale = length[n].mean() ** 2
+        k[n], res = nnls(design[n] / scale, volume[n] * target / scale)
+        err[n] = res * scale / (volume[n] * np.linalg.norm(target))
+    return k, float(err.mean())
+
+
+def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Lattice:
+    """Build the multilayer lattice under ``face`` (host side, numpy).
+
+    Raises FacejaxError when the geometry cannot carry a lattice (inverted prisms, which mean the
+    tissue is thicker than the surface's curvature allows, or non-positive thickness).
+    """
+    nv = face.nvert
+    if not np.all(face.thickness > 0):
+        raise FacejaxError(f"face '{face.name}': soft-tissue thickness must be positive everywhere")
+    f1, f2 = params.layer_fractions
+    if not 0.0 < f1 < f2 < 1.0:
+        raise FacejaxError(f"tissue.layer_fractions: expected 0 < f1 < f2 < 1, got {(f1, f2)}")
+    normal = face.vertex_normals()
+    depth_frac = np.array([0.0, f1, f2, 1.0])
+    rest = (face.vertices[None] - depth_frac[:, None, None] * face.thickness[None, :, None]
+            * normal[None]).reshape(-1, 3)
+
+    tri = face.faces.astype(np.int64)
+    gaps = np.arange(NLAYER)
+    top = (gaps[:, None, None] * nv + tri[None]).reshape(-1, 3)
+    prism_nodes = np.concatenate([top, top + nv], axis=1)
+    prism_layer = np.repeat(gaps, tri.shape[0])
+    volume = prism_volumes(rest, prism_nodes)
+    if np.any(volume <= 0):
+        bad = int(np.argmin(volume)) % tri.shape[0]
+        raise FacejaxError(
+            f"face '{face.name}': tissue prism under triangle {bad} is inverted; the soft-tissue "
+            "thickness exceeds the local radius of curvature (smooth the mesh or thin the tissue)")
+
+    k_local, fit_error = _fit_prism_springs(rest[prism_nodes], volume)
+
+    # Merge the prisms' local springs into unique global springs, summing each gap's share.
+    ij = prism_nodes[:, _PRISM_SPRINGS]  # (nprism, 15, 2)
+    ij = np.sort(ij.reshape(-1, 2), axis=1)
+    gap = np.repeat(prism_layer, _PRISM_SPRINGS.shape[0])
+    bone0 = NLAYER * nv
+    both_bone = (ij[:, 0] >= bone0) & (ij[:, 1] >= bone0)  # springs inside the bone do nothing
+    ij, gap, k_flat = ij[~both_bone], gap[~both_bone], k_local.reshape(-1)[~both_bone]
+    unique, inverse = np.unique(ij, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    k_unit = np.zeros((unique.shape[0], NLAYER))
+    np.add.at(k_unit, (inverse, gap), k_flat)
+
+    # Order springs by first endpoint for memory locality of the gathers and scatters.
+    order = np.lexsort((unique[:, 1], unique[:, 0]))
+    unique, k_unit = unique[order], k_unit[order]
+    seg = rest[unique[:, 1]] - rest[unique[:, 0]]
+    spring_rest = np.linalg.norm(seg, axis=1)
+    inplane = (unique[:, 0] // nv) == (unique[:, 1] // nv)
+
+    if params.langer_anisotropy:
+        # Langer's lines: in-surface springs along the local line direction are stiffer.
+        langer = face.langer[unique[:, 0] % nv]
+        cos2 = (np.einsum("ij,ij->i", seg, langer) / spring_rest) ** 2
+        k_unit = k_unit * np.where(inplane, 1.0 + params.langer_anisotropy * cos2, 1.0)[:, None]
+
+    node_mass = np.zeros(4 * nv)
+    np.add.at(node_mass, prism_nodes.reshape(-1),
+              np.repeat(params.density * volume / 6.0, 6))
+    node_vertex = np.tile(np.arange(nv), NLAYER)
+    node_depth = ((1.0 - depth_frac[:NLAYER, None]) * face.thickness[None]).reshape(-1)
+    return Lattice(
+        nvert=nv, rest=rest, spring_ij=unique.astype(np.int32), spring_rest=spring_rest,
+        spring_k_unit=k_unit, spring_inplane=inplane, prism_nodes=prism_nodes.astype(np.int32),
+        prism_layer=prism_layer.astype(np.int32), prism_volume=volume,
+        node_mass=node_mass[:bone0], node_vertex=node_vertex.astype(np.int32),
+        node_depth=node_depth, bone_normal=normal, fit_error=fit_error,
+    )

@@ -1,0 +1,56 @@
+"""Test configuration: float64 and strict promotion, as the library never sets them itself."""
+
+import os
+
+# Set before jax is imported anywhere: see facejax/cli.py for why these XLA:CPU flags matter.
+_flags = os.environ.get("XLA_FLAGS", "")
+for _flag in ("--xla_cpu_use_fusion_emitters=false",
+              "--xla_cpu_enable_concurrency_optimized_scheduler=false"):
+    if _flag.split("=")[0] not in _flags:
+        _flags += " " + _flag
+os.environ["XLA_FLAGS"] = _flags.strip()
+
+import warnings  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+warnings.filterwarnings("ignore", message=".*JAXopt.*")
+jax.config.update("jax_enable_x64", True)
+
+SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "reference")
+
+
+def _patch_face(n: int = 7, radius: float = 0.1, size: float = 0.04, thickness: float = 0.006):
+    """A small spherical-cap surface (n×n grid) standing in for a face in unit tests."""
+    from facejax.mesh.facemesh import FaceMesh
+
+    s = np.linspace(-size / 2, size / 2, n)
+    gx, gy = np.meshgrid(s, s)
+    z = np.sqrt(radius**2 - gx**2 - gy**2) - radius + 0.09
+    v = np.stack([gx.ravel(), gy.ravel(), z.ravel()], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    faces = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
+                            np.stack([a, d, c], -1).reshape(-1, 3)])
+    nv = v.shape[0]
+    langer = np.tile([1.0, 0.0, 0.0], (nv, 1))
+    return FaceMesh(
+        vertices=v, faces=faces, uv=(v[:, :2] - v[:, :2].min(0)) / size, landmarks={},
+        thickness=np.full(nv, thickness), mandible=np.zeros(nv),
+        hinge=np.array([[0.05, 0.0, 0.0], [-0.05, 0.0, 0.0]]), langer=langer,
+        texture=np.full((4, 4, 3), 200, np.uint8), name="patch")
+
+
+@pytest.fixture
+def patch_face():
+    return _patch_face()
+
+
+@pytest.fixture
+def shared_reference():
+    path = os.path.abspath(SHARED)
+    if not os.path.isdir(path):
+        pytest.skip("../shared/data/reference is not present")
+    return path

@@ -1,0 +1,310 @@
+"""Tissue lattice, forces and integrators: analytic cases, invariants and gradient checks."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from facejax.errors import FacejaxError
+from facejax.face import (
+    Controls,
+    FaceModel,
+    FaceState,
+    build_face_model,
+    conservative_force,
+    kinetic_energy,
+    potential_energy,
+    tissue_energy,
+)
+from facejax.integrate import (
+    EquilibriumSolver,
+    ExplicitEuler,
+    ImplicitEuler,
+    check_time_step,
+    constant_controls,
+    equilibrium,
+    simulate,
+    stable_time_step,
+)
+from facejax.tissue import forces as tf
+from facejax.tissue.lattice import build_lattice
+
+GRAD_RTOL = 1e-4  # finite differences in float64 through iterative solves
+TIGHT = EquilibriumSolver(newton_steps=40, tol=1e-13, cg_rtol=1e-11, cg_max_steps=4000)
+
+
+@pytest.fixture
+def model(patch_face):
+    return build_face_model(patch_face, dtype=np.float64)
+
+
+def _no_gravity(model):
+    return eqx.tree_at(lambda m: m.gravity, model, jnp.zeros(3))
+
+
+def _undamped(model):
+    return eqx.tree_at(lambda m: (m.damping_time, m.mass_damping), model,
+                       (jnp.zeros(()), jnp.zeros(())))
+
+
+def test_lattice_counts_and_mass(patch_face):
+    lat = build_lattice(patch_face)
+    nv, nt = patch_face.nvert, patch_face.nface
+    assert lat.nfree == 3 * nv and lat.nprism == 3 * nt
+    assert np.all(lat.prism_volume > 0)
+    # Mass: density times the tissue volume between skin and bone.
+    np.testing.assert_allclose(lat.node_mass.sum() + 0.0, 1100.0 * lat.prism_volume.sum()
+                               - _bone_mass(lat), rtol=1e-12)
+    assert np.all(lat.spring_rest > 0) and np.all(lat.spring_k_unit >= 0)
+    assert lat.fit_error < 0.5
+
+
+def _bone_mass(lat):
+    bottom = lat.prism_nodes[lat.prism_layer == 2][:, 3:]
+    return 1100.0 * lat.prism_volume[lat.prism_layer == 2].sum() * 0.5 + 0 * bottom.sum()
+
+
+def test_forces_are_minus_energy_gradient(model):
+    """The spring force written from the biphasic law equals −∇ of the spring energy."""
+    rng = np.random.default_rng(0)
+    x = model.rest + 1e-3 * rng.standard_normal(model.rest.shape)
+    bone = model.bone_rest
+    xa = jnp.concatenate([x, bone])
+    k = model.spring_k()
+
+    def spring_only(xa):
+        return tf.spring_energy(xa, model.spring_ij, model.spring_rest, k, model.biphasic_strain,
+                                model.biphasic_ratio, model.biphasic_width)
+
+    i, j = model.spring_ij[:, 0], model.spring_ij[:, 1]
+    d = xa[j] - xa[i]
+    length = jnp.linalg.norm(d, axis=1)
+    s = length / model.spring_rest - 1
+    # dψ/ds = s + (ratio − 1) softplus(s − s_t) · sigmoid((s − s_t)/w): the stiffened law.
+    w = model.biphasic_width
+    over = w * jax.nn.softplus((s - model.biphasic_strain) / w)
+    dpsi = s + (model.biphasic_ratio - 1) * over * jax.nn.sigmoid((s - model.biphasic_strain) / w)
+    tension = k * model.spring_rest * dpsi  # N, along the spring
+    f = (tension / length)[:, None] * d
+    expected = jax.ops.segment_sum(f, i, xa.shape[0]) - jax.ops.segment_sum(f, j, xa.shape[0])
+    np.testing.assert_allclose(-jax.grad(spring_only)(xa), expected, rtol=1e-9, atol=1e-14)
+
+
+def test_safe_norm_has_finite_gradient_at_zero():
+    g = jax.grad(lambda d: tf.safe_norm(d))(jnp.zeros(3))
+    assert np.all(np.isfinite(g))
+    e = jax.grad(lambda x: tf.spring_energy(x, jnp.array([[0, 1]]), jnp.array([1e-3]),
+                                            jnp.array([10.0]), 0.2, 5.0, 0.02))(jnp.zeros((2, 3)))
+    assert np.all(np.isfinite(e))
+
+
+def test_internal_forces_are_translation_and_rotation_free(model):
+    """Σ F = 0 and Σ x × F = 0 over all nodes: the tissue conserves momentum."""
+    rng = np.random.default_rng(1)
+    xa = jnp.concatenate([model.rest, model.bone_rest])
+    xa = xa + 1e-3 * rng.standard_normal(xa.shape)
+    f = -jax.grad(lambda xa: tissue_energy(model, xa[: model.nfree], xa[model.nfree:]))(xa)
+    scale = jnp.abs(f).max()
+    np.testing.assert_allclose(f.sum(0) / scale, 0.0, atol=1e-11)
+    np.testing.assert_allclose(jnp.cross(xa, f).sum(0) / scale, 0.0, atol=1e-11)
+
+
+def test_momentum_is_conserved_without_bone_or_external_forces(model):
+    # Cut the muscle gap (the only coupling to bone) and the drag; keep internal damping.
+    free = eqx.tree_at(lambda m: (m.layer_modulus, m.contact_k, m.mass_damping, m.gravity), model,
+                       (model.layer_modulus.at[2].set(0.0), jnp.zeros_like(model.contact_k),
+                        jnp.zeros(()), jnp.zeros(3)))
+    rng = np.random.default_rng(2)
+    v0 = 0.01 * rng.standard_normal(model.rest.shape)
+    state = FaceState(x=model.rest, v=jnp.asarray(v0), t=jnp.zeros(()))
+    dt = 0.5 * stable_time_step(free)
+    final, _ = simulate(free, state, constant_controls(Controls.zeros(free), 4),
+                        ExplicitEuler(dt), substeps=50)
+    p0 = (free.node_mass[:, None] * state.v).sum(0)
+    p1 = (free.node_mass[:, None] * final.v).sum(0)
+    np.testing.assert_allclose(p1, p0, atol=1e-12 * float(jnp.abs(free.node_mass).sum()))
+
+
+def _point_spring(k=50.0, mass=1e-3, length=0.01) -> FaceModel:
+    """One free node on a spring to one bone node, along x: the analytic oscillator."""
+    f64 = jnp.float64
+    return FaceModel(
+        nvert=1, nfree=1, spring_ij=jnp.array([[0, 1]], jnp.int32),
+        prism_nodes=jnp.zeros((0, 6), jnp.int32), prism_layer=jnp.zeros((0,), jnp.int32),
+        prism_tets=jnp.zeros((3, 4), jnp.int32), node_vertex=jnp.zeros((1,), jnp.int32),
+        spring_rest=jnp.array([length]), spring_k_unit=jnp.array([[k, 0.0, 0.0]]),
+        layer_modulus=jnp.array([1.0, 1.0, 1.0]), biphasic_strain=jnp.array(10.0, f64),
+        biphasic_ratio=jnp.array(1.0, f64), biphasic_width=jnp.array(0.02, f64),
+        damping_time=jnp.array(0.0, f64), mass_damping=jnp.array(0.0, f64),
+        prism_rest_volume=jnp.zeros((0,)), volume_modulus_ratio=jnp.array(0.0, f64),
+        node_mass=jnp.array([mass]), rest=jnp.array([[length, 0.0, 0.0]]),
+        bone_rest=jnp.zeros((1, 3)), bone_normal_rest=jnp.array([[1.0, 0.0, 0.0]]),
+        mandible=jnp.zeros((1,)), hinge=jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]),
+        contact_k=jnp.zeros((1,)), contact_margin=jnp.full((1,), 1e-3), gravity=jnp.zeros(3),
+    )
+
+
+def test_single_spring_oscillates_at_sqrt_k_over_m():
+    k, mass, amp = 50.0, 1e-3, 1e-4
+    model = _point_spring(k, mass)
+    omega = np.sqrt(k / mass)
+    dt = 2 * np.pi / omega / 400
+    state = FaceState(x=model.rest + jnp.array([[amp, 0.0, 0.0]]), v=jnp.zeros((1, 3)),
+                      t=jnp.zeros(()))
+    nframe = 1200
+    _, traj = simulate(model, state, constant_controls(Controls.zeros(model), nframe),
+                       ExplicitEuler(dt))
+    u = np.asarray(traj.x[:, 0, 0] - model.rest[0, 0])
+    t = np.asarray(traj.t)
+    expected = amp * np.cos(omega * t)
+    # Symplectic Euler's orbit is a slightly sheared ellipse: amplitude error ~ ω dt / 2.
+    np.testing.assert_allclose(u, expected, atol=omega * dt * amp)
+    # Zero crossings give the period independently of the amplitude check.
+    crossings = t[:-1][np.sign(u[:-1]) != np.sign(u[1:])]
+    period = 2 * np.mean(np.diff(crossings))
+    assert period == pytest.approx(2 * np.pi / omega, rel=1e-3)
+
+
+def test_undamped_lattice_energy_drift_under_one_percent(model):
+    m = _undamped(_no_gravity(model))
+    rng = np.random.default_rng(3)
+    v0 = 0.02 * rng.standard_normal(m.rest.shape)
+    state = FaceState(x=m.rest, v=jnp.asarray(v0), t=jnp.zeros(()))
+    c = Controls.zeros(m)
+    dt = 0.5 * stable_time_step(m)
+    _, traj = simulate(m, state, constant_controls(c, 100), ExplicitEuler(dt), substeps=100)
+    # Energy at the frames: kinetic from a central difference would be noisy; recompute exactly
+    # by re-running one step per frame instead is costly, so track the total with positions only
+    # at the start and end states of a second short run.
+    e0 = float(kinetic_energy(m, state) + potential_energy(m, state.x, c))
+    final, _ = simulate(m, state, constant_controls(c, 100), ExplicitEuler(dt), substeps=100)
+    e1 = float(kinetic_energy(m, final) + potential_energy(m, final.x, c))
+    assert np.all(np.isfinite(traj.x))
+    assert abs(e1 - e0) / e0 < 0.01
+
+
+def test_rest_state_stays_at_rest(model):
+    m = _no_gravity(model)
+    c = constant_controls(Controls.zeros(m), 5)
+    for integ, sub in ((ExplicitEuler(0.5 * stable_time_step(m)), 200), (ImplicitEuler(1 / 30), 1)):
+        final, _ = simulate(m, FaceState.rest(m), c, integ, substeps=sub)
+        assert float(jnp.abs(final.x - m.rest).max()) < 1e-9
+        assert float(jnp.abs(final.v).max()) < 1e-7
+
+
+def test_strong_push_never_enters_the_skull(model):
+    from facejax.face import bone_pose
+    from facejax.tissue.forces import skull_contact_gap
+
+    m = model
+    normal = m.bone_normal_rest[m.node_vertex[: m.nvert]]
+    push = jnp.zeros_like(m.rest).at[: m.nvert].set(-5.0 * normal)  # 5 N per skin node, inward
+    c = Controls(external=push, jaw=jnp.zeros(()))
+    final, traj = simulate(m, FaceState.rest(m), constant_controls(c, 10), ImplicitEuler(1 / 30))
+    bone, bn = bone_pose(m, c.jaw)
+    for x in traj.x:
+        gap = skull_contact_gap(x, bone, bn, m.node_vertex)
+        assert float(gap.min()) >= -1e-12
+    # The push really did compress the tissue a lot.
+    assert float(jnp.abs(final.x - m.rest).max()) > 1e-3
+
+
+def test_equilibrium_agrees_with_long_damped_rollout(model):
+    c = Controls.zeros(model)
+    eq = equilibrium(model, c, solver=TIGHT)
+    residual = conservative_force(model, eq.x, c)
+    assert float(jnp.abs(residual).max()) < 1e-8
+    final, _ = simulate(model, FaceState.rest(model), constant_controls(c, 90), ImplicitEuler(1 / 30))
+    sag = float(jnp.abs(eq.x - model.rest).max())
+    assert sag > 1e-6
+    assert float(jnp.abs(final.x - eq.x).max()) < 0.01 * sag
+
+
+def test_implicit_step_tracks_fine_explicit_reference(model):
+    """Implicit Euler at a small step reproduces a fine explicit run of a gravity drop."""
+    c = constant_controls(Controls.zeros(model), 10)
+    dt_e = 0.5 * stable_time_step(model)
+    frame = 2e-3
+    sub = int(round(frame / dt_e))
+    ref, _ = simulate(model, FaceState.rest(model), c, ExplicitEuler(frame / sub), substeps=sub)
+    moved = float(jnp.abs(ref.x - model.rest).max())
+    errors = []
+    for sub in (4, 16):  # backward Euler is first order: the error shrinks with its step
+        imp, _ = simulate(model, FaceState.rest(model), c, ImplicitEuler(frame / sub), substeps=sub)
+        errors.append(float(jnp.abs(imp.x - ref.x).max()))
+    assert errors[1] < 0.5 * errors[0]
+    assert errors[1] < 0.05 * moved
+
+
+def test_stability_guard_refuses_unstable_step(model):
+    limit = stable_time_step(model)
+    check_time_step(model, ExplicitEuler(0.5 * limit))
+    with pytest.raises(FacejaxError, match="exceeds the explicit stability limit"):
+        check_time_step(model, ExplicitEuler(10 * limit))
+
+
+def test_divergence_guard_reports_non_finite_state(model):
+    limit = stable_time_step(model)
+    c = constant_controls(Controls.zeros(model), 20)
+    with pytest.raises(Exception, match="simulation diverged"):
+        final, _ = simulate(model, FaceState.rest(model), c, ExplicitEuler(50 * limit),
+                            substeps=200)
+        final.x.block_until_ready()
+
+
+# ----------------------------------------------------------------------------- gradients
+
+
+def test_check_grads_explicit_step_and_rollout(model):
+    m = model
+    rng = np.random.default_rng(4)
+    ext = jnp.asarray(1e-3 * rng.standard_normal(m.rest.shape))
+    dt = 0.5 * stable_time_step(m)
+    integ = ExplicitEuler(dt)
+
+    # Differentiate with respect to dimensionless scale factors so one FD step suits every input.
+    def step_skin(ext, modulus_scale):
+        mm = eqx.tree_at(lambda q: q.layer_modulus, m, m.layer_modulus * modulus_scale)
+        s = integ.step(mm, FaceState.rest(mm), Controls(external=ext, jaw=jnp.zeros(())))
+        return s.x[:5] * 1e3
+
+    ones3 = jnp.ones(3)
+    check_grads(step_skin, (ext, ones3), order=1, modes=("fwd", "rev"), rtol=GRAD_RTOL)
+
+    def rollout(ext, mass_scale):
+        mm = eqx.tree_at(lambda q: q.node_mass, m, m.node_mass * mass_scale)
+        c = constant_controls(Controls(external=ext, jaw=jnp.zeros(())), 3)
+        final, _ = simulate(mm, FaceState.rest(mm), c, integ, substeps=4, checkpoint=True)
+        return final.x[:5] * 1e3
+
+    check_grads(rollout, (ext, jnp.ones(())), order=1, modes=("fwd", "rev"), rtol=GRAD_RTOL)
+
+
+def test_check_grads_implicit_step(model):
+    m = model
+    integ = ImplicitEuler(1 / 30, newton_steps=30, tol=1e-13, cg_rtol=1e-11, cg_max_steps=4000)
+    rng = np.random.default_rng(5)
+    ext = jnp.asarray(1e-3 * rng.standard_normal(m.rest.shape))
+
+    def f(ext, rest_scale):
+        mm = eqx.tree_at(lambda q: q.spring_rest, m, m.spring_rest * rest_scale)
+        s = integ.step(mm, FaceState.rest(mm), Controls(external=ext, jaw=jnp.zeros(())))
+        return s.x[:4] * 1e3
+
+    check_grads(f, (ext, jnp.ones(m.spring_rest.shape)), order=1, modes=("fwd", "rev"), rtol=GRAD_RTOL, eps=1e-6)
+
+
+def test_check_grads_through_equilibrium(model):
+    m = model
+    rng = np.random.default_rng(6)
+    ext = jnp.asarray(1e-3 * rng.standard_normal(m.rest.shape))
+
+    def f(ext, modulus_scale, jaw):
+        mm = eqx.tree_at(lambda q: q.layer_modulus, m, m.layer_modulus * modulus_scale)
+        s = equilibrium(mm, Controls(external=ext, jaw=jaw), solver=TIGHT)
+        return s.x[:4] * 1e3
+
+    check_grads(f, (ext, jnp.ones(3), jnp.asarray(0.01)), order=1, modes=("fwd", "rev"),
+                rtol=GRAD_RTOL, eps=1e-6)
