@@ -66,10 +66,11 @@ def _fixed_points(lay: L.Layout) -> np.ndarray:
     d = np.linalg.norm(e3[:, None, :] - p3[None, :, :], axis=-1).min(axis=1)
     extra = extra[d > 0.6 * size(extra)]
     # ... and offset points too close to each other (rows of two holes never meet, but corners).
-    keep = []
-    for i, q in enumerate(L.surface2(extra)):
-        if all(np.linalg.norm(q - L.surface2(extra[j : j + 1])[0]) > 0.5 * size(extra[i : i + 1])[0]
-               for j in keep):
+    e3 = L.surface2(extra)
+    h = size(extra)
+    keep: list[int] = []
+    for i in range(len(extra)):
+        if not keep or np.min(np.linalg.norm(e3[keep] - e3[i], axis=1)) > 0.5 * h[i]:
             keep.append(i)
     return np.concatenate([pts, extra[keep]])
 
@@ -89,12 +90,33 @@ def domain_mesh0() -> DomainMesh:
     return DomainMesh(pts, tri, curve, param, dict(lay.landmarks), dict(lay.rims))
 
 
+def _arclength_midpoints(pa: np.ndarray, pb: np.ndarray, nsamp: int = 8) -> np.ndarray:
+    """Domain points on segments pa-pb halfway along the segments' 3D images.
+
+    Where the surface map is strongly non-linear (under the chin, the nose's underside) the
+    domain midpoint is not the 3D midpoint and the child triangles would be skewed.
+    """
+    t = np.linspace(0.0, 1.0, nsamp + 1)
+    seg = pa[:, None, :] + t[None, :, None] * (pb - pa)[:, None, :]
+    p3 = L.surface2(seg.reshape(-1, 2)).reshape(len(pa), nsamp + 1, 3)
+    cum = np.concatenate(
+        [np.zeros((len(pa), 1)), np.cumsum(np.linalg.norm(np.diff(p3, axis=1), axis=2), axis=1)],
+        axis=1,
+    )
+    half = 0.5 * cum[:, -1:]
+    k = np.clip(np.sum(cum < half, axis=1) - 1, 0, nsamp - 1)
+    rows = np.arange(len(pa))
+    c0, c1 = cum[rows, k], cum[rows, k + 1]
+    tm = t[k] + (half[:, 0] - c0) / np.maximum(c1 - c0, 1e-300) * (t[1] - t[0])
+    return pa + tm[:, None] * (pb - pa)
+
+
 def _refine(dm: DomainMesh) -> DomainMesh:
     """Split each triangle in four (Loop vertex order); boundary midpoints go back on curve."""
     n = len(dm.pts)
     faces, edges, count = subdivide_topology(dm.faces, n)
     a, b = edges[:, 0], edges[:, 1]
-    mid = 0.5 * (dm.pts[a] + dm.pts[b])
+    mid = _arclength_midpoints(dm.pts[a], dm.pts[b])
     curve = np.full(len(edges), -1, dtype=np.int64)
     param = np.full(len(edges), np.nan)
     on = (count == 1) & (dm.curve[a] >= 0) & (dm.curve[a] == dm.curve[b])
@@ -107,8 +129,9 @@ def _refine(dm: DomainMesh) -> DomainMesh:
         tm = np.mod(ta + 0.5 * dt, 1.0)
         mid[sel] = fns[cid](tm)
         curve[sel], param[sel] = cid, tm
+    pts = np.concatenate([dm.pts, mid])
     return DomainMesh(
-        pts=np.concatenate([dm.pts, mid]),
+        pts=pts,
         faces=faces,
         curve=np.concatenate([dm.curve, curve]),
         param=np.concatenate([dm.param, param]),

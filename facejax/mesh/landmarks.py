@@ -67,7 +67,6 @@ EXTRA_NAMES: tuple[str, ...] = (
     "trichion",
     "forehead",
     "glabella",
-    "rhinion",
     "mid_philtrum",
     "sublabiale",
     "pogonion",

@@ -116,21 +116,31 @@ class Layout:
     loops: tuple
 
 
+def _nose_bridge() -> np.ndarray:
+    """Frontal y0 of iBUG 27-30: nasion, two bridge points, and the pronasale (the most anterior
+    midline point), spaced evenly in final height (the nose tilt moves points down)."""
+    y0 = np.linspace(-0.02, S.Y_NASION, 2001)
+    P = surface2(np.stack([np.zeros_like(y0), y0], axis=1))
+    tip = int(np.argmax(P[:, 2]))
+    y_final = P[tip:, 1]  # increasing with y0 above the tip
+    targets = np.linspace(P[tip, 1], P[-1, 1], 4)[::-1]
+    return np.interp(targets, y_final, y0[tip:])
+
+
 def _frontal_targets() -> dict[str, tuple[float, float]]:
     """Frontal (x0, y0) design positions of the landmarks that are not on a boundary curve."""
     t: dict[str, tuple[float, float]] = {}
-    ye, yg, yn = S.Y_EYE, S.Y_GLABELLA, S.Y_NASION
+    ye, yg = S.Y_EYE, S.Y_GLABELLA
     brow = [(0.050, ye + 0.0105), (0.0415, ye + 0.0165), (0.0315, ye + 0.0190),
             (0.0220, ye + 0.0185), (0.0125, ye + 0.0160)]
     # 17..21 right brow lateral -> medial, 22..26 left brow medial -> lateral
     for k, (x, y) in enumerate(brow):
         t[ibug_name(17 + k)] = (-x, y)
         t[ibug_name(26 - k)] = (x, y)
-    y_tip = -0.0128
-    for k in range(4):  # 27..30 nasion to pronasale
-        t[ibug_name(27 + k)] = (0.0, yn + (y_tip - yn) * k / 3.0)
-    base = [(-S.X_ALARE, -0.0178), (-0.0078, -0.0205), (0.0, S.Y_SUBNASALE), (0.0078, -0.0205),
-            (S.X_ALARE, -0.0178)]
+    for k, y0 in enumerate(_nose_bridge()):  # 27..30 nasion to pronasale
+        t[ibug_name(27 + k)] = (0.0, y0)
+    base = [(-S.X_ALARE, -0.0140), (-0.0076, -0.0195), (0.0, S.Y_SUBNASALE), (0.0076, -0.0195),
+            (S.X_ALARE, -0.0140)]
     for k, xy in enumerate(base):  # 31..35
         t[ibug_name(31 + k)] = xy
     t[ibug_name(48)] = (-S.X_CHEILION, S.Y_STOMION)

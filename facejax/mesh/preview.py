@@ -31,11 +31,19 @@ def _rot_y(deg: float) -> np.ndarray:
 def _face_colours(face: FaceMesh, textured: bool) -> np.ndarray:
     if not textured or face.texture is None or face.texture.size == 0:
         return np.tile(np.array([0.85, 0.68, 0.58]), (face.nface, 1))
+    from scipy.ndimage import gaussian_filter
+
     uv = face.uv[face.faces].mean(axis=1)
     h, w = face.texture.shape[:2]
+    # Average the texture over about a triangle's footprint, not one texel (no speckle).
+    e1 = face.uv[face.faces[:, 1]] - face.uv[face.faces[:, 0]]
+    e2 = face.uv[face.faces[:, 2]] - face.uv[face.faces[:, 0]]
+    area = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    sigma = 0.35 * np.sqrt(np.median(area) * h * w)
+    tex = gaussian_filter(face.texture[..., :3].astype(float), (sigma, sigma, 0))
     j = np.clip((uv[:, 0] * w).astype(int), 0, w - 1)
     i = np.clip(((1.0 - uv[:, 1]) * h).astype(int), 0, h - 1)
-    return face.texture[i, j, :3] / 255.0
+    return tex[i, j] / 255.0
 
 
 def render_view(face: FaceMesh, ax, yaw_deg: float, *, textured: bool = True,
@@ -88,9 +96,45 @@ def render_view(face: FaceMesh, ax, yaw_deg: float, *, textured: bool = True,
     ax.axis("off")
 
 
+def _langer_strokes(face: FaceMesh, ax, yaw_deg: float, every: int) -> None:
+    R = _rot_y(yaw_deg)
+    v = face.vertices @ R.T
+    d = face.langer @ R.T
+    nv = face.vertex_normals() @ R.T
+    sel = np.arange(0, face.nvert, every)
+    sel = sel[nv[sel, 2] > 0.3]
+    L = 0.0035
+    seg = np.stack([v[sel, :2] - L * d[sel, :2], v[sel, :2] + L * d[sel, :2]], axis=1)
+    from matplotlib.collections import LineCollection
+
+    ax.add_collection(LineCollection(seg, colors="k", linewidths=0.6, zorder=6))
+
+
+def write_maps(face: FaceMesh, out_dir, *, dpi: int = 130) -> Path:
+    """One PNG with the skull annotation: thickness (mm), mandible weight, Langer's lines."""
+    out_dir = Path(out_dir)
+    fig, axs = plt.subplots(2, 3, figsize=(13, 9))
+    for row, yaw in enumerate((0.0, 90.0)):
+        render_view(face, axs[row, 0], yaw, values=face.thickness * 1e3, cmap="magma")
+        render_view(face, axs[row, 1], yaw, values=face.mandible, cmap="coolwarm")
+        render_view(face, axs[row, 2], yaw, textured=False)
+        _langer_strokes(face, axs[row, 2], yaw, every=max(1, face.nvert // 1500))
+    lo, hi = face.thickness.min() * 1e3, face.thickness.max() * 1e3
+    axs[0, 0].set_title(f"tissue thickness {lo:.1f}-{hi:.1f} mm")
+    axs[0, 1].set_title("mandible weight 0-1")
+    axs[0, 2].set_title("Langer's lines")
+    path = out_dir / f"{face.name}_maps.png"
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", facecolor="white")
+    plt.close(fig)
+    return path
+
+
 def write_previews(face: FaceMesh, out_dir, *, landmarks: bool = True, dpi: int = 160,
-                   edges: bool = False) -> list[Path]:
+                   edges: bool = False, maps: bool = False) -> list[Path]:
     """Write front, three-quarter and profile PNGs (textured), plus a landmark overlay sheet.
+
+    With ``maps=True`` also the skull-annotation sheet of :func:`write_maps`.
 
     Returns:
       the written paths.
@@ -115,4 +159,6 @@ def write_previews(face: FaceMesh, out_dir, *, landmarks: bool = True, dpi: int 
             fig.savefig(tmp, dpi=dpi, bbox_inches="tight", facecolor="white")
         plt.close(fig)
         paths.append(path)
+    if maps:
+        paths.append(write_maps(face, out_dir))
     return paths

@@ -126,8 +126,8 @@ def mouth_warp(p, q):
 
 # ---------------------------------------------------------------------------------------------
 # Eyes: almond-shaped palpebral fissures in frontal coordinates.
-EYE_UPPER = 0.0068  # upper-lid rim height above the canthal chord at its peak
-EYE_LOWER = 0.0036  # lower-lid rim depth below the chord
+EYE_UPPER = 0.0062  # upper-lid rim height above the canthal chord at its peak
+EYE_LOWER = 0.0033  # lower-lid rim depth below the chord
 EYE_TILT = 0.002  # exocanthion higher than endocanthion (positive canthal tilt)
 
 
@@ -161,7 +161,7 @@ def _eye_local(side: int, x0, y0):
     ux, uy = d / L
     rx, ry = x0 - endo[0], y0 - endo[1]
     s = (rx * ux + ry * uy) / L
-    v = -rx * uy + ry * ux
+    v = side * (-rx * uy + ry * ux)  # positive upward on both eyes
     return s, v
 
 
@@ -189,36 +189,51 @@ def _seg_dist(x, y, a, b):
 # Features. Each returns a displacement in metres at frontal coordinates (x0, y0).
 
 
+NOSE_TILT = 0.45  # rad: the nose grows forward and down, like the real nasal axis
+# Midline nose profile over frontal y0 (before the tilt): height above the base and ridge width.
+_NOSE_Y = np.array([-0.0222, -0.0205, -0.0175, -0.0140, -0.0100, -0.0065, -0.0040, -0.0015,
+                    0.002, 0.008, 0.016, 0.026, 0.033, 0.042])
+_NOSE_H = PchipInterpolator(_NOSE_Y, [0.0000, 0.0017, 0.0060, 0.0115, 0.0168, 0.0200, 0.0205,
+                                      0.0187, 0.0153, 0.0110, 0.0071, 0.0034, 0.0015, 0.0000])
+_NOSE_W = PchipInterpolator(_NOSE_Y, [0.0072, 0.0072, 0.0074, 0.0076, 0.0078, 0.0078, 0.0074,
+                                      0.0066, 0.0060, 0.0055, 0.0053, 0.0058, 0.0066, 0.0080])
+
+
 def _nose(x, y):
-    """Dorsum ridge from nasion to tip, tip lobule, alae with their grooves, nostrils."""
-    ys = np.array([0.042, 0.033, 0.026, 0.016, 0.006, -0.004, -0.011, -0.0135, -0.0158,
-                   -0.0185, -0.0207, -0.0222])
-    hs = np.array([0.000, 0.0015, 0.0035, 0.0075, 0.0115, 0.0152, 0.0184, 0.0190, 0.0165,
-                   0.0095, 0.0030, 0.0000])
-    ws = np.array([0.0080, 0.0068, 0.0060, 0.0054, 0.0056, 0.0062, 0.0072, 0.0076, 0.0076,
-                   0.0070, 0.0070, 0.0070])
-    yy = np.clip(y, ys[-1], ys[0])
-    h = PchipInterpolator(ys[::-1], hs[::-1])(yy)
-    w = PchipInterpolator(ys[::-1], ws[::-1])(yy)
-    h = np.where((y > ys[0]) | (y < ys[-1]), 0.0, h)
+    """Nose height (m) along the tilted nasal axis: dorsum, tip lobule, alae, nostrils.
+
+    Written over frontal (x0, y0) *before* the tilt moves each point down by h sin(NOSE_TILT);
+    the tilt spreads the columella and nostrils (which face down) over more of the domain.
+    """
+    ys = _NOSE_Y
+    yy = np.clip(y, ys[0], ys[-1])
+    h = np.where((y < ys[0]) | (y > ys[-1]), 0.0, _NOSE_H(yy))
+    w = _NOSE_W(yy)
     ridge = h * np.exp(-0.5 * np.abs(x / w) ** 2.2)
     # Tip lobule with the two domes: rounds the tip and makes it a little bulbous.
-    tip = 0.0016 * _g(x, y, 0.0, -0.0128, 0.0062, 0.0042) + 0.0006 * _sym(
-        _g, x, y, 0.0038, -0.0125, 0.0025, 0.003
+    tip = 0.0018 * _g(x, y, 0.0, -0.0045, 0.0062, 0.0048) + 0.0005 * _sym(
+        _g, x, y, 0.0038, -0.0040, 0.0028, 0.0032
     )
-    # Alae: flat-topped wings with a crisp edge (the alar-facial groove).
-    alae = 0.0088 * _sym(_g, x, y, 0.0128, -0.0172, 0.0052, 0.0042, power=1.7)
-    groove = -0.0011 * _sym(_ring, x, y, 0.0128, -0.0172, 0.0067, 0.0010)
+    # Alae: rounded wings with a soft alar-facial groove around their top and back.
+    alae = 0.0080 * _sym(_g, x, y, 0.0124, -0.0130, 0.0055, 0.0050, power=1.25)
+    groove = -0.0007 * _sym(_ring, x, y, 0.0124, -0.0130, 0.0072, 0.0017)
     # Nostrils: pits on the underside, either side of the columella.
-    nostrils = -0.0045 * _sym(_g, x, y, 0.0068, -0.0196, 0.0026, 0.0017)
-    # Keep the nostrils from digging below the lip surface.
-    return ridge + tip + alae + groove + np.maximum(nostrils, -0.5 * (ridge + alae))
+    nostrils = -0.0040 * _sym(_g, x, y, 0.0064, -0.0160, 0.0028, 0.0030)
+    base = ridge + tip + alae
+    # Keep the nostrils from digging below the lip surface (smooth minimum).
+    dig = -_softplus(-nostrils, 0.5 * base, 0.0004)
+    return base + groove + dig
+
+
+def _softplus(a, cap, k):
+    """Smooth min(a, cap) for a >= 0 with softness k (m)."""
+    return cap - k * np.log1p(np.exp(np.clip((cap - a) / k, -50, 50)))
 
 
 def _ring(x, y, cx, cy, r, w):
     """A gaussian ring of radius ``r`` and half-width ``w`` around (cx, cy), open below the ala."""
     d = np.hypot((x - cx), (y - cy) * 1.1)
-    upper = 1.0 / (1.0 + np.exp(-(y - cy + 0.002) / 0.0015))
+    upper = 1.0 / (1.0 + np.exp(-(y - cy + 0.003) / 0.002))
     return np.exp(-0.5 * ((d - r) / w) ** 2) * upper
 
 
@@ -250,7 +265,7 @@ def _lips(x, y):
     def roll(t, amp, h, over):
         inner = amp * (2.0 * np.minimum(t, 1.0) - np.minimum(t, 1.0) ** 2)
         outer = amp * np.exp(-0.5 * (np.maximum(t - 1.0, 0.0) * h / over) ** 2)
-        ridge = 0.0006 * np.exp(-0.5 * ((t - 1.0) * h / 0.0008) ** 2)  # the white roll
+        ridge = 0.0005 * np.exp(-0.5 * ((t - 1.0) * h / 0.0012) ** 2)  # the white roll
         return np.where(t < 1.0, inner, outer) + ridge
 
     z_up = roll(tu, 0.0036, hu, 0.0045)
@@ -282,12 +297,12 @@ def _eyes(x, y):
         sc = np.clip(s, 0.0, 1.0)
         inside = np.exp(-0.5 * (np.maximum(np.abs(s - 0.5) - 0.45, 0.0) / 0.04) ** 2)
         crease_v = EYE_UPPER * np.sin(np.pi * sc**0.8) ** 0.9 + 0.0042 + 0.0012 * np.sin(np.pi * sc)
-        out += -0.0010 * inside * np.exp(-0.5 * ((v - crease_v) / 0.0011) ** 2)
+        out += -0.0009 * inside * np.exp(-0.5 * ((v - crease_v) / 0.0015) ** 2)
         low_v = -EYE_LOWER * np.sin(np.pi * sc**1.35) ** 0.9
-        out += 0.0006 * inside * np.exp(-0.5 * ((v - low_v + 0.0022) / 0.0012) ** 2)
-        # Tear trough: a hollow running down-out from the inner canthus.
-        d, _ = _seg_dist(x, y, (side * 0.018, Y_EYE - 0.010), (side * 0.030, Y_EYE - 0.016))
-        out += -0.0012 * np.exp(-0.5 * (d / 0.0032) ** 2)
+        out += 0.0005 * inside * np.exp(-0.5 * ((v - low_v + 0.0024) / 0.0016) ** 2)
+        # Tear trough: a soft hollow running down-out from the inner canthus.
+        d, _ = _seg_dist(x, y, (side * 0.019, Y_EYE - 0.011), (side * 0.031, Y_EYE - 0.017))
+        out += -0.0008 * np.exp(-0.5 * (d / 0.0045) ** 2)
     return out
 
 
@@ -303,8 +318,8 @@ def _cheeks(x, y):
     """Front-facing cheek forms: cheek fat lateral to the nasolabial fold, fold, chin, sulcus."""
     fat = 0.0042 * _sym(_g, x, y, 0.031, Y_SUBNASALE + 0.002, 0.0105, 0.0125)
     d, t = _seg_dist(np.abs(x), y, (0.0195, Y_SUBNASALE + 0.005), (0.033, Y_STOMION - 0.008))
-    fold = -0.0011 * np.exp(-0.5 * (d / 0.0022) ** 2) * np.sin(np.pi * np.clip(t, 0, 1)) ** 0.5
-    chin = 0.0047 * _g(x, y, 0.0, Y_GNATHION + 0.011, 0.0135, 0.0092)
+    fold = -0.0010 * np.exp(-0.5 * (d / 0.0028) ** 2) * np.sin(np.pi * np.clip(t, 0, 1)) ** 0.5
+    chin = 0.0060 * _g(x, y, 0.0, Y_GNATHION + 0.0115, 0.0140, 0.0095)
     sulcus = -0.0024 * _g(x, y, 0.0, Y_STOMION - 0.0185, 0.0135, 0.0036)
     return fat + fold + chin + sulcus
 
@@ -312,19 +327,18 @@ def _cheeks(x, y):
 def _lateral(x, y):
     """Features along the base normal: zygoma, zygomatic arch, temples, masseter, submalar."""
     malar = 0.0062 * _sym(_g, x, y, 0.041, Y_EYE - 0.020, 0.0140, 0.0110)
-    arch = 0.0030 * _sym(_g, x, y, 0.060, Y_EYE - 0.019, 0.0110, 0.0055)
+    arch = 0.0015 * _sym(_g, x, y, 0.060, Y_EYE - 0.019, 0.0120, 0.0085)
     orbit_rim = 0.0026 * _sym(_g, x, y, 0.052, Y_EYE + 0.001, 0.0055, 0.0120)
     temple = -0.0040 * _sym(_g, x, y, 0.058, Y_GLABELLA + 0.006, 0.0090, 0.0140)
-    submalar = -0.0032 * _sym(_g, x, y, 0.046, Y_STOMION + 0.014, 0.0090, 0.0110)
-    masseter = 0.0024 * _sym(_g, x, y, 0.055, Y_STOMION - 0.004, 0.0075, 0.0150)
+    submalar = -0.0022 * _sym(_g, x, y, 0.045, Y_STOMION + 0.013, 0.0100, 0.0120)
+    masseter = 0.0018 * _sym(_g, x, y, 0.052, Y_STOMION - 0.006, 0.0090, 0.0160)
     return malar + arch + orbit_rim + temple + submalar + masseter
 
 
 def front_field(x0, y0):
-    """Displacement along +z (m) of all front-facing features at frontal (x0, y0)."""
+    """Displacement along +z (m) of the front-facing features except the nose at (x0, y0)."""
     return (
-        _nose(x0, y0)
-        + _lips(x0, y0)
+        _lips(x0, y0)
         + _mouth_region(x0, y0)
         + _eyes(x0, y0)
         + _brows_forehead(x0, y0)
@@ -347,11 +361,15 @@ def surface(p, q):
     x0 = A * np.sin(th)
     zb = F * np.cos(th)
     # Front features fade out toward the sides, where +z runs along the surface.
-    front = front_field(x0, y0) * np.clip(np.cos(th), 0.0, None) ** 0.5
+    fade = np.clip(np.cos(th), 0.0, None) ** 0.5
+    front = front_field(x0, y0) * fade
+    nose = _nose(x0, y0) * fade
     lat = _lateral(x0, y0)
     nx, nz = F * np.sin(th), A * np.cos(th)
     nn = np.hypot(nx, nz)
-    return np.stack([x0 + lat * nx / nn, y0, zb + front + lat * nz / nn], axis=1)
+    y = y0 - nose * np.sin(NOSE_TILT)
+    z = zb + front + nose * np.cos(NOSE_TILT) + lat * nz / nn
+    return np.stack([x0 + lat * nx / nn, y, z], axis=1)
 
 
 def frontal(p, q):
@@ -379,10 +397,10 @@ _HALF_OUTLINE = np.array(
         [_P_SIDE, 0.000],
         [_P_SIDE - 0.001, 0.022],
         [0.1115, 0.040],
-        [0.104, 0.057],
-        [0.090, 0.075],
-        [0.068, 0.089],
-        [0.040, 0.0975],
+        [0.103, 0.056],
+        [0.088, 0.072],
+        [0.067, 0.0865],
+        [0.040, 0.0962],
         [0.000, Y_TRICHION],
     ]
 )

@@ -100,10 +100,39 @@ def loop_positions(vertices: np.ndarray, faces: np.ndarray):
     even = (1 - k * beta).reshape(shape) * v + beta.reshape(shape) * nbr_sum
     on_b = bcount == 2
     even[on_b] = 0.75 * v[on_b] + 0.125 * bsum[on_b]
-    # Where boundaries touch (bcount > 2) or a vertex is isolated, keep it where it is.
-    odd_corner = (bcount > 2) | (valence == 0)
-    even[odd_corner] = v[odd_corner]
+    # Corners stay put: where boundaries touch (bcount > 2), isolated vertices, and sharp
+    # boundary corners (the eye canthi, the mouth-slit corners) where the two boundary edges
+    # meet at less than CORNER_DEG.
+    keep = (bcount > 2) | (valence == 0) | (on_b & _sharp_corner(v, be, n))
+    even[keep] = v[keep]
     return np.concatenate([even, odd])
+
+
+CORNER_DEG = 120.0  # boundary vertices with a sharper turn than this keep their position
+
+
+def _sharp_corner(v: np.ndarray, be: np.ndarray, n: int) -> np.ndarray:
+    """(n,) True at boundary vertices whose two boundary edges meet at < CORNER_DEG."""
+    if v.ndim != 2 or v.shape[1] < 2:
+        return np.zeros(n, bool)
+    first = np.full(n, -1)
+    second = np.full(n, -1)
+    for a, b in ((be[:, 0], be[:, 1]), (be[:, 1], be[:, 0])):
+        for i, j in zip(a.tolist(), b.tolist(), strict=True):
+            if first[i] < 0:
+                first[i] = j
+            else:
+                second[i] = j
+    ok = (first >= 0) & (second >= 0)
+    out = np.zeros(n, bool)
+    idx = np.flatnonzero(ok)
+    d1 = v[first[idx]] - v[idx]
+    d2 = v[second[idx]] - v[idx]
+    cos = np.sum(d1 * d2, axis=1) / np.maximum(
+        np.linalg.norm(d1, axis=1) * np.linalg.norm(d2, axis=1), 1e-300
+    )
+    out[idx] = cos > np.cos(np.deg2rad(CORNER_DEG))
+    return out
 
 
 def midpoint_values(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
