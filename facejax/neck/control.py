@@ -5,9 +5,9 @@ One frame is solved in two stages, both on exact derivatives and both jittable /
 1. **Posture** (:func:`solve_posture`): the joint angles ``q`` that put the skull at the target
    orientation ``R_*`` while sharing the rotation out over the levels in proportion to their
    ranges of motion (a prior ``Σ q_j² / range_j``: the atlanto-axial joint takes about half of
-   the axial rotation, the nodding joint a fifth of the flexion). Damped Gauss–Newton on
-   ``[e(q)/σ_θ ; q/√range]`` with ``e(q) = vee(R_*ᵀ R(q) − R(q)ᵀ R_*)/2`` (≈ sin θ · axis:
-   smooth, no arccos), projected onto the joint ranges.
+   the axial rotation, the nodding joint a fifth of the flexion), with the orientation error
+   ``e(q) = vee(R_*ᵀ R(q) − R(q)ᵀ R_*)/2`` (≈ sin θ · axis: smooth, no arccos) as an equality
+   constraint; projected onto the joint ranges.
 2. **Activations** (:func:`solve_activations`): for that posture and the frame's q̇, q̈ the
    muscle torque is affine in the activations, ``B f = A a + c`` (rigid tendons), so::
 
@@ -32,7 +32,6 @@ from jax import lax
 
 from facejax.neck import dynamics as D
 
-POSE_SIGMA = 1e-4     # rad; orientation term of the posture solve (prior weight 1 per rad)
 TORQUE_SIGMA = 0.01   # N m; 1 cost unit per 0.01 N m of residual torque, ~ Σa² of 1 muscle
 GN_ITERS = 25
 QP_ITERS = 3000
@@ -76,23 +75,27 @@ def residual_torque(model: D.NeckModel, q, qd, qdd, act):
 
 
 def solve_posture(model: D.NeckModel, r_target, q0=None, iters: int = GN_ITERS):
-    """Joint angles (ndof,) putting the skull at ``r_target`` (3, 3); see the module notes."""
+    """Joint angles (ndof,) putting the skull at ``r_target`` (3, 3); see the module notes.
+
+    Sequential quadratic programming on ``min ½ Σ q_j²/range_j  s.t.  e(q) = 0``: each
+    iteration linearises the orientation error and takes the weighted minimum-norm posture,
+    ``q ← W⁻¹Jᵀ (J W⁻¹ Jᵀ)⁻¹ (J q − e)`` (a 3×3 solve, well conditioned in float32), then
+    projects onto the joint ranges.
+    """
     dtype = model.dt.dtype
     q = jnp.zeros(model.ndof, dtype=dtype) if q0 is None else q0
-    w = 1.0 / jnp.sqrt(model.joint_hi - model.joint_lo) * jnp.sqrt(2.0)
+    winv = 0.5 * (model.joint_hi - model.joint_lo)
 
-    def resid(qq):
-        e = orientation_error(skull_rotation(model, qq), r_target)
-        return jnp.concatenate([e / POSE_SIGMA, w * qq])
+    def err(qq):
+        return orientation_error(skull_rotation(model, qq), r_target)
 
-    def gn(_, qq):
-        r = resid(qq)
-        j = jax.jacfwd(resid)(qq)
-        h = j.T @ j + 1e-6 * jnp.eye(model.ndof, dtype=dtype)
-        qq = qq - jnp.linalg.solve(h, j.T @ r)
-        return jnp.clip(qq, model.joint_lo, model.joint_hi)
+    def sqp(_, qq):
+        e = err(qq)
+        j = jax.jacfwd(err)(qq)
+        lam = jnp.linalg.solve((j * winv) @ j.T, j @ qq - e)
+        return jnp.clip(winv * (j.T @ lam), model.joint_lo, model.joint_hi)
 
-    return lax.fori_loop(0, iters, gn, q)
+    return lax.fori_loop(0, iters, sqp, q)
 
 
 def activation_problem(model: D.NeckModel, q, qd, qdd):

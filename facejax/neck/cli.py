@@ -1,0 +1,356 @@
+"""``facejax neck``: simulate, fit activations to head motion, export MJCF.
+
+Config files are TOML with one ``[neck]`` table, strictly validated (unknown keys and wrong types
+are errors naming ``FILE:neck.key``)::
+
+    [neck]
+    duration = 1.0          # s
+    dt = 0.001              # s
+    curves = "degroote"     # or "mujoco"
+    stiffness_scale = 1.0   # scales every joint spring
+    tone = 0.0              # co-contraction level for tension control / fitting
+    target = [0.0, 0.0, 0.0]  # skull orientation (flex, lat, axial) in degrees: if given,
+                              # simulate holds it with tension-control activations
+    reflex = false          # add the stretch reflex around the target
+    impulse = 0.0           # N s, flexion impulse at the skull at t = impulse_time
+    impulse_time = 0.1      # s
+    excitation = 0.0        # uniform constant excitation (ignored when target is given)
+    fps = 30                # video frame rate
+    dynamic = true          # fit: refine through the dynamics
+    maxiter = 60            # fit: iterations of the dynamic refinement
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tomllib
+from pathlib import Path
+
+from facejax.errors import FacejaxError
+
+SCHEMA = {
+    "duration": (float, 1.0),
+    "dt": (float, 1e-3),
+    "curves": (str, "degroote"),
+    "stiffness_scale": (float, 1.0),
+    "tone": (float, 0.0),
+    "target": (list, None),
+    "reflex": (bool, False),
+    "impulse": (float, 0.0),
+    "impulse_time": (float, 0.1),
+    "excitation": (float, 0.0),
+    "fps": (int, 30),
+    "dynamic": (bool, True),
+    "maxiter": (int, 60),
+}
+
+
+def load_config(path: str | None) -> dict:
+    """Read and validate the ``[neck]`` table of a TOML file (defaults for what is missing)."""
+    cfg = {k: v for k, (_, v) in SCHEMA.items()}
+    if path is None:
+        return cfg
+    p = Path(path)
+    if not p.exists():
+        raise FacejaxError(f"{path}: no such config file")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise FacejaxError(f"{path}: invalid TOML ({err})") from None
+    for key in data:
+        if key != "neck":
+            raise FacejaxError(f"{path}:{key}: unknown table (expected [neck])")
+    table = data.get("neck", {})
+    if not isinstance(table, dict):
+        raise FacejaxError(f"{path}:neck: expected a table")
+    for key, value in table.items():
+        if key not in SCHEMA:
+            raise FacejaxError(f"{path}:neck.{key}: unknown key (known: {', '.join(SCHEMA)})")
+        typ, _ = SCHEMA[key]
+        if typ is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if typ is int and isinstance(value, bool) or not isinstance(value, typ):
+            raise FacejaxError(f"{path}:neck.{key}: expected {typ.__name__}, got {value!r}")
+        cfg[key] = value
+    _check(cfg, str(path))
+    return cfg
+
+
+def _check(cfg: dict, where: str) -> None:
+    def bad(key, msg):
+        raise FacejaxError(f"{where}:neck.{key}: {msg}")
+
+    if not cfg["duration"] > 0:
+        bad("duration", "must be > 0")
+    if not 0 < cfg["dt"] <= 0.01:
+        bad("dt", "must be in (0, 0.01] s")
+    if cfg["curves"] not in ("degroote", "mujoco"):
+        bad("curves", "must be 'degroote' or 'mujoco'")
+    if not cfg["stiffness_scale"] > 0:
+        bad("stiffness_scale", "must be > 0")
+    if not 0 <= cfg["tone"] < 1:
+        bad("tone", "must be in [0, 1)")
+    if not 0 <= cfg["excitation"] <= 1:
+        bad("excitation", "must be in [0, 1]")
+    if cfg["target"] is not None:
+        t = cfg["target"]
+        if len(t) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                  for v in t):
+            bad("target", "must be three numbers (flex, lat, axial) in degrees")
+    if cfg["fps"] < 1:
+        bad("fps", "must be >= 1")
+    if cfg["maxiter"] < 0:
+        bad("maxiter", "must be >= 0")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("neck", help="the biomechanical neck (C1–C7, skull, 72 muscles)")
+    sub = p.add_subparsers(dest="neck_command", metavar="SUBCOMMAND")
+    sub.required = True
+    s = sub.add_parser("simulate", help="simulate the neck and write bodies, activations, video")
+    s.add_argument("--config", help="TOML file with a [neck] table")
+    s.add_argument("--duration", type=float, help="simulated time in seconds (overrides config)")
+    s.add_argument("--out", required=True, help="results folder")
+    s.add_argument("--no-video", action="store_true", help="skip the MP4")
+    s.set_defaults(handler=cmd_simulate)
+    f = sub.add_parser("fit", help="recover the 72 activations from a head-pose CSV")
+    f.add_argument("poses", help="CSV with time and skull orientation columns")
+    f.add_argument("--config", help="TOML file with a [neck] table")
+    f.add_argument("--out", required=True, help="results folder")
+    f.add_argument("--static-only", action="store_true", help="skip the dynamic refinement")
+    f.set_defaults(handler=cmd_fit)
+    e = sub.add_parser("export-mjcf", help="write the neck as MuJoCo XML")
+    e.add_argument("--config", help="TOML file with a [neck] table")
+    e.add_argument("--out", required=True, help="output .xml path")
+    e.set_defaults(handler=cmd_export)
+
+
+def _model(cfg: dict):
+    from facejax.neck import dynamics as D
+    from facejax.neck.skeleton import build_skeleton
+
+    skel = build_skeleton(stiffness_scale=cfg["stiffness_scale"], dt=cfg["dt"])
+    model = D.make_neck(skel, curves=cfg["curves"])
+    D.check_stability(model)
+    return model
+
+
+def cmd_export(args) -> int:
+    from facejax.atomic import write_text
+    from facejax.neck.mjcf import to_mjcf
+
+    cfg = load_config(args.config)
+    write_text(args.out, to_mjcf(_model(cfg)))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _progress():
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), TimeElapsedColumn(),
+                    transient=False)
+
+
+def cmd_simulate(args) -> int:
+    import jax.numpy as jnp
+    import numpy as np
+
+    from facejax.atomic import atomic_path, write_json
+    from facejax.neck import control as C
+    from facejax.neck import dynamics as D
+    from facejax.neck.inverse import matrix_to_quat, write_table_csv
+
+    cfg = load_config(args.config)
+    if args.duration is not None:
+        if not args.duration > 0:
+            raise FacejaxError(f"--duration must be > 0, got {args.duration}")
+        cfg["duration"] = args.duration
+    model = _model(cfg)
+    steps = int(round(cfg["duration"] / cfg["dt"]))
+    out = Path(args.out)
+    with _progress() as prog, atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        task = prog.add_task("neck simulate", total=4)
+        state0 = D.rest_state(model)
+        tau_ext = jnp.zeros((steps, model.ndof), dtype=model.dt.dtype)
+        sol = None
+        if cfg["target"] is not None:
+            r = C.euler_to_matrix(*[math.radians(v) for v in cfg["target"]])
+            sol = C.tension_control(model, r, cfg["tone"])
+            state0 = D.NeckState(q=sol.q, qd=jnp.zeros_like(sol.q), act=sol.act, t=state0.t)
+            u = jnp.broadcast_to(sol.act, (steps, model.nmuscle))
+        else:
+            u = jnp.full((steps, model.nmuscle), cfg["excitation"], dtype=model.dt.dtype)
+        if cfg["impulse"] != 0.0:
+            k0 = int(round(cfg["impulse_time"] / cfg["dt"]))
+            npulse = max(1, int(round(0.02 / cfg["dt"])))
+            q_at = state0.q
+            _, _, jv, _ = D.body_jacobians(model, q_at)
+            force = jnp.array([cfg["impulse"] / (npulse * cfg["dt"]), 0.0, 0.0])
+            tau_ext = tau_ext.at[k0:k0 + npulse].set(jv[-1] @ force.astype(model.dt.dtype))
+        prog.advance(task)
+        prog.update(task, description="neck simulate: integrating")
+        if cfg["reflex"] and sol is not None:
+            import equinox as eqx
+            reflex = C.make_reflex(model, sol.q, sol.act)
+            _, tr = eqx.filter_jit(C.rollout_reflex)(model, state0, reflex, tau_ext)
+        else:
+            _, tr = D.simulate(model, state0, u, tau_ext)
+        q = np.concatenate([np.asarray(state0.q)[None], np.asarray(tr.q)])
+        acts = np.concatenate([np.asarray(state0.act)[None], np.asarray(tr.act)])
+        if not np.all(np.isfinite(q)):
+            raise FacejaxError("simulation diverged (non-finite state): reduce neck.dt")
+        prog.advance(task)
+        prog.update(task, description="neck simulate: writing tables")
+        times = np.concatenate([[0.0], np.asarray(tr.t)])
+        pos, rot = _poses(model, q)
+        quat = matrix_to_quat(rot)
+        with open(tmp / "bodies.csv", "w") as fh:
+            fh.write("time,body,px,py,pz,qw,qx,qy,qz\n")
+            for k in range(len(times)):
+                for b, name in enumerate(model.body_names):
+                    p, qq = pos[k, b], quat[k, b]
+                    fh.write(f"{times[k]:.6f},{name},{p[0]:.9g},{p[1]:.9g},{p[2]:.9g},"
+                             f"{qq[0]:.9g},{qq[1]:.9g},{qq[2]:.9g},{qq[3]:.9g}\n")
+        write_table_csv(tmp / "activations.csv", times, model.muscle_names, acts)
+        prog.advance(task)
+        video = None
+        if not args.no_video:
+            prog.update(task, description="neck simulate: rendering video")
+            video = _write_video(tmp / "neck.mp4", model, q, acts, times,
+                                 cfg["fps"])
+        prog.advance(task)
+        skull0 = pos[0, -1]
+        r0 = rot[0, -1]
+        angle = [math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(r0.T @ r) - 1) / 2))))
+                 for r in rot[:, -1]]
+        summary = {
+            "command": "neck simulate",
+            "config": cfg,
+            "steps": steps,
+            "dt": cfg["dt"],
+            "duration": cfg["duration"],
+            "bodies": list(model.body_names),
+            "nmuscle": model.nmuscle,
+            "skull_final_position_m": [float(v) for v in pos[-1, -1]],
+            "skull_displacement_m": float(np.linalg.norm(pos[-1, -1] - skull0)),
+            "skull_max_rotation_deg": float(max(angle)),
+            "joint_angle_max_rad": float(np.abs(q).max()),
+            "mean_activation": float(acts.mean()),
+            "video": video,
+        }
+        if sol is not None:
+            summary["target_pose_error_deg"] = float(np.degrees(float(sol.pose_error)))
+            summary["target_residual_torque_max_Nm"] = float(np.abs(np.asarray(sol.residual)).max())
+        write_json(tmp / "summary.json", summary)
+    print(f"wrote {out}")
+    return 0
+
+
+def _poses(model, q):
+    import jax
+    import numpy as np
+
+    from facejax.neck import dynamics as D
+
+    f = jax.jit(jax.vmap(lambda qq: D.body_poses(model, qq)))
+    pos, rot = f(q)
+    return np.asarray(pos, dtype=float), np.asarray(rot, dtype=float)
+
+
+def _write_video(path: Path, model, q, act, times, fps: int) -> str:
+    """Side view (sagittal) and front view of the skeleton with muscles as lines coloured by
+    activation (blue → red), MP4 via OpenCV's mp4v codec."""
+    import cv2
+    import jax
+    import numpy as np
+
+    from facejax.neck import dynamics as D
+    from facejax.neck.mjcf import muscle_points
+
+    dt = float(times[1] - times[0]) if len(times) > 1 else 1.0
+    stride = max(1, int(round(1.0 / (fps * dt))))
+    idx = np.arange(0, len(times), stride)
+    pts_fn = jax.jit(jax.vmap(lambda qq: D.point_positions(model, qq)))
+    pts = np.asarray(pts_fn(q[idx]))
+    pos, _ = _poses(model, q[idx])
+    paths = muscle_points(model)
+    w, h = 640, 360
+    scale = 1300.0
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+    if not writer.isOpened():
+        raise FacejaxError(f"cannot open a video writer for {path}")
+
+    def proj(p, view):
+        if view == 0:   # side view: x to the right, z up
+            return int(w * 0.25 + scale * p[0]), int(h * 0.8 - scale * p[2])
+        return int(w * 0.75 - scale * p[1]), int(h * 0.8 - scale * p[2])
+
+    try:
+        for k, i in enumerate(idx):
+            img = np.full((h, w, 3), 255, np.uint8)
+            cv2.putText(img, f"t = {times[i]:.3f} s", (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+                        (0, 0, 0), 1, cv2.LINE_AA)
+            for view in (0, 1):
+                chain = [np.zeros(3)] + list(pos[k])
+                for a, b in zip(chain[:-1], chain[1:], strict=True):
+                    cv2.line(img, proj(a, view), proj(b, view), (60, 60, 60), 4, cv2.LINE_AA)
+                for p in chain:
+                    cv2.circle(img, proj(p, view), 5, (40, 40, 40), -1, cv2.LINE_AA)
+                sk = pos[k, -1]
+                cv2.circle(img, proj(sk + np.array([0.015, 0, 0.05]), view), int(scale * 0.09),
+                           (120, 120, 120), 2, cv2.LINE_AA)
+                for m, path_idx in enumerate(paths):
+                    a = float(np.clip(act[i, m], 0, 1))
+                    color = (int(255 * (1 - a)), 40, int(255 * a))  # BGR: blue → red
+                    for p0, p1 in zip(path_idx[:-1], path_idx[1:], strict=True):
+                        cv2.line(img, proj(pts[k, p0], view), proj(pts[k, p1], view), color, 1,
+                                 cv2.LINE_AA)
+            writer.write(img)
+    finally:
+        writer.release()
+    return path.name
+
+
+def cmd_fit(args) -> int:
+    import numpy as np
+
+    from facejax.atomic import atomic_path, write_json
+    from facejax.neck import inverse as I
+
+    cfg = load_config(args.config)
+    times, rot = I.read_head_pose(args.poses)
+    model = _model(cfg)
+    I.frame_steps(model, times)
+    out = Path(args.out)
+    with _progress() as prog, atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        task = prog.add_task("neck fit: static optimisation", total=3)
+        static = I.static_inverse(model, times, rot, cfg["tone"])
+        prog.advance(task)
+        if args.static_only or not cfg["dynamic"]:
+            res = I.InverseResult(static=static, excitation=static.act, act=static.act,
+                                  force=static.force, sim_pose_error=static.pose_error,
+                                  q=static.q)
+        else:
+            prog.update(task, description="neck fit: dynamic refinement")
+            res = I.dynamic_inverse(model, times, rot, static, cfg["maxiter"])
+        prog.advance(task)
+        summary = I.write_outputs(tmp, model, times, res)
+        summary = {"command": "neck fit", "poses": str(args.poses), "config": cfg,
+                   "dynamic": not (args.static_only or not cfg["dynamic"]), **summary}
+        write_json(tmp / "summary.json", summary)
+        prog.advance(task)
+    n_bad = len(summary["unreachable_frames"])
+    print(f"wrote {out}: pose RMSE {summary['sim_pose_rmse_deg']:.3f} deg, "
+          f"{n_bad} unreachable frame(s)")
+    del np
+    return 0
+
+
+def _argparse_check() -> argparse.ArgumentParser:  # pragma: no cover - for ad-hoc use
+    parser = argparse.ArgumentParser(prog="facejax")
+    register(parser.add_subparsers(dest="command"))
+    return parser
