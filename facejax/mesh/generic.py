@@ -173,4 +173,8 @@ def generic_face(level: int = DEFAULT_LEVEL) -> FaceMesh:
         level=int(level),
         fill_landmarks=False,
     )
+    # The result is cached and shared: make its arrays read-only so no caller corrupts it.
+    for arr in (face.vertices, face.faces, face.uv, face.thickness, face.mandible, face.hinge,
+                face.langer, face.texture, *face.rims.values()):
+        arr.setflags(write=False)
     return face

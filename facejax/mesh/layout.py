@@ -131,8 +131,7 @@ def _frontal_targets() -> dict[str, tuple[float, float]]:
     """Frontal (x0, y0) design positions of the landmarks that are not on a boundary curve."""
     t: dict[str, tuple[float, float]] = {}
     ye, yg = S.Y_EYE, S.Y_GLABELLA
-    brow = [(0.050, ye + 0.0105), (0.0415, ye + 0.0165), (0.0315, ye + 0.0190),
-            (0.0220, ye + 0.0185), (0.0125, ye + 0.0160)]
+    brow = list(zip(S.BROW_X[::-1].tolist(), S.BROW_Y[::-1].tolist(), strict=True))
     # 17..21 right brow lateral -> medial, 22..26 left brow medial -> lateral
     for k, (x, y) in enumerate(brow):
         t[ibug_name(17 + k)] = (-x, y)
@@ -196,7 +195,7 @@ def _jaw_offset(bottom_q: float) -> float:
 
 
 def _jaw_curve(outline_pts: np.ndarray) -> np.ndarray:
-    """17 iBUG jaw points: a curve inside the outline, from ear level round the chin.
+    """17 iBUG jaw points: a curve inside the outline, from eye level round the chin.
 
     Its distance (3D) from the outline is the one that puts iBUG 8 at the gnathion height.
     """
@@ -210,12 +209,12 @@ def _jaw_curve(outline_pts: np.ndarray) -> np.ndarray:
     eps = 1e-5
     stretch = np.linalg.norm(surface2(loop + eps * inward) - surface2(loop), axis=1) / eps
     off = loop + inward * (_jaw_offset(float(loop[0, 1])) / stretch)[:, None]
-    # Keep the part below ear level (q < 0.012), walking from the right side (p < 0) round
+    # Keep the part below eye level, walking from the right side (p < 0) round
     # the chin to the left; the loop starts under the chin going toward +p.
     order = np.concatenate([np.arange(n // 2, n), np.arange(0, n // 2 + 1)])
     seq = off[order]
     seq = seq[np.abs(seq[:, 0]) > -1]  # keep all; cut by height below
-    below = seq[:, 1] < 0.012
+    below = seq[:, 1] < S.Y_EYE - 0.003
     first, last = np.argmax(below), len(below) - np.argmax(below[::-1]) - 1
     seq = seq[first:last + 1]
     # Add the exact ear-level end points, then sample 17 points equally spaced in 3D.

@@ -131,6 +131,12 @@ EYE_LOWER = 0.0033  # lower-lid rim depth below the chord
 EYE_TILT = 0.002  # exocanthion higher than endocanthion (positive canthal tilt)
 
 
+# Eyebrow midline (left brow, medial -> lateral): frontal x, y and hair-band half-thickness.
+BROW_X = np.array([0.0125, 0.0220, 0.0315, 0.0415, 0.0500])
+BROW_Y = Y_EYE + np.array([0.0195, 0.0225, 0.0230, 0.0205, 0.0145])
+BROW_THICK = np.array([0.0042, 0.0048, 0.0044, 0.0036, 0.0024])
+
+
 def eye_frame(side: int):
     """Endocanthion and exocanthion (x0, y0) of eye ``side`` (+1 left, -1 right)."""
     endo = np.array([side * X_ENDO, Y_EYE - 0.5 * EYE_TILT])
@@ -193,8 +199,8 @@ NOSE_TILT = 0.45  # rad: the nose grows forward and down, like the real nasal ax
 # Midline nose profile over frontal y0 (before the tilt): height above the base and ridge width.
 _NOSE_Y = np.array([-0.0222, -0.0205, -0.0175, -0.0140, -0.0100, -0.0065, -0.0040, -0.0015,
                     0.002, 0.008, 0.016, 0.026, 0.033, 0.042])
-_NOSE_H = PchipInterpolator(_NOSE_Y, [0.0000, 0.0017, 0.0060, 0.0115, 0.0168, 0.0200, 0.0205,
-                                      0.0187, 0.0153, 0.0110, 0.0071, 0.0034, 0.0015, 0.0000])
+_NOSE_H = PchipInterpolator(_NOSE_Y, [0.0000, 0.0020, 0.0070, 0.0133, 0.0193, 0.0230, 0.0236,
+                                      0.0215, 0.0175, 0.0125, 0.0079, 0.0037, 0.0015, 0.0000])
 _NOSE_W = PchipInterpolator(_NOSE_Y, [0.0072, 0.0072, 0.0074, 0.0076, 0.0078, 0.0078, 0.0074,
                                       0.0066, 0.0060, 0.0055, 0.0053, 0.0058, 0.0066, 0.0080])
 
@@ -276,6 +282,9 @@ def _lips(x, y):
 def _mouth_region(x, y):
     """The muzzle (orbicularis oris over the dental arch), philtrum and mouth-corner dimples."""
     muzzle = 0.0035 * _g(x, y, 0.0, Y_STOMION, 0.024, 0.016)
+    # The premaxilla carries the nose base and upper lip forward (subnasale ahead of the lips'
+    # corners, as on real faces).
+    muzzle += 0.0032 * _g(x, y, 0.0, Y_SUBNASALE - 0.004, 0.013, 0.011)
     # Philtral columns from the subnasale to the Cupid's bow peaks, with the dimple between.
     yt = np.clip((y - Y_STOMION) / (Y_SUBNASALE - Y_STOMION), 0.0, 1.0)
     band = np.exp(-0.5 * ((y - 0.5 * (Y_SUBNASALE + vermilion_border(x, True))) / 0.0055) ** 2)
@@ -291,7 +300,9 @@ def _eyes(x, y):
     for side in (-1, 1):
         endo, exo = eye_frame(side)
         c = 0.5 * (endo + exo)
-        out += -0.0095 * _g(x, y, c[0] + side * 0.0005, c[1] + 0.001, 0.0150, 0.0115)
+        out += -0.0095 * _g(x, y, c[0] - side * 0.0035, c[1] + 0.001, 0.0140, 0.0115)
+        # The inner canthus sits deep beside the nasal bridge.
+        out += -0.0028 * _g(x, y, side * (X_ENDO + 0.001), Y_EYE, 0.0050, 0.0060)
         out += 0.0052 * _g(x, y, c[0], c[1] + 0.0005, 0.0115, 0.0078)
         s, v = _eye_local(side, x, y)
         sc = np.clip(s, 0.0, 1.0)

@@ -73,9 +73,7 @@ def _brow_strokes(rng, x, y, n):
     """Eyebrow hairs: short dark strokes along each brow arch, tilted outward and up."""
     img = np.zeros((n, n))
     for side in (-1.0, 1.0):
-        xs = np.array([0.0125, 0.0220, 0.0315, 0.0415, 0.0500])
-        ys = S.Y_EYE + np.array([0.0160, 0.0185, 0.0190, 0.0165, 0.0105])
-        thick = np.array([0.0042, 0.0048, 0.0044, 0.0036, 0.0024])
+        xs, ys, thick = S.BROW_X, S.BROW_Y, S.BROW_THICK
         for _ in range(900):
             s = rng.uniform(0.0, 1.0)
             cx = np.interp(s, np.linspace(0, 1, 5), xs)
