@@ -300,9 +300,20 @@ def test_langer_lines(face1):
 def test_skull_mesh(face1):
     bone, faces, is_mand = skull_mesh(face1)
     assert bone.shape == face1.vertices.shape and faces.shape == face1.faces.shape
-    assert is_mand.dtype == bool and 0.1 < is_mand.mean() < 0.6
+    assert is_mand.shape == (face1.nvert,) and is_mand.dtype == bool
+    assert 0.1 < is_mand.mean() < 0.6
+    assert is_mand[face1.landmarks["pogonion"]] and not is_mand[face1.landmarks["nasion"]]
+    # Opening the jaw: rotating the mandible vertices about the hinge keeps them rigid.
+    axis = face1.hinge[0] - face1.hinge[1]
+    axis /= np.linalg.norm(axis)
+    assert abs(axis[0]) > 0.99
     depth = np.linalg.norm(face1.vertices - bone, axis=1)
     assert np.allclose(depth, face1.thickness)
+    # The bone surface does not fold over (the skin-to-bone directions are smoothed).
+    def fnorm(v):
+        return np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+
+    assert np.all(np.sum(fnorm(bone) * fnorm(face1.vertices), axis=1) > 0)
     # The bone lies behind the skin on the front of the face.
     front = face1.vertex_normals()[:, 2] > 0.8
     assert np.all(bone[front, 2] < face1.vertices[front, 2])

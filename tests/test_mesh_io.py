@@ -237,6 +237,13 @@ def test_mediapipe_face(mediapipe):
     assert face.rims["lip_upper"][0] == lm["ibug60"] and face.rims["lip_upper"][-1] == lm["ibug64"]
     assert np.allclose(np.linalg.norm(face.langer, axis=1), 1.0)
     assert face.texture.shape == (1024, 1024, 3)  # no texture in the file: the procedural one
+    from facejax.mesh.skull import skull_mesh
+
+    bone, faces, is_mand = skull_mesh(face)
+    assert is_mand[lm["gnathion"]] and not is_mand[lm["nasion"]]
+    fn = [np.cross(x[faces[:, 1]] - x[faces[:, 0]], x[faces[:, 2]] - x[faces[:, 0]])
+          for x in (bone, face.vertices)]
+    assert np.mean(np.sum(fn[0] * fn[1], axis=1) > 0) > 0.98
 
 
 # --- previews ----------------------------------------------------------------------------------

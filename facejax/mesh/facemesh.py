@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
+
+BONE_NORMAL_SIGMA = 0.009  # m, smoothing radius of the skin-to-bone directions
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -69,9 +72,31 @@ class FaceMesh:
             np.add.at(n, f[:, k], fn)
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
+    @functools.cached_property
+    def bone_normals(self) -> np.ndarray:
+        """(nvert, 3) unit outward directions from bone to skin.
+
+        Area-weighted face normals averaged with gaussian weights of width ``BONE_NORMAL_SIGMA``
+        (m, in 3D, so across the mouth slit too), so the offset bone surface stays smooth and
+        unfolded where the skin curves more tightly than the tissue is thick (nose tip, lips).
+        On fine meshes every k-th face stands in for its neighbours (a few thousand sources).
+        """
+        from scipy.spatial import cKDTree
+
+        v, f = self.vertices, self.faces
+        fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # 2 * area * normal
+        stride = max(1, len(f) // 4000)
+        src = np.arange(0, len(f), stride)
+        cen = v[f[src]].mean(axis=1)
+        d = cKDTree(v).sparse_distance_matrix(cKDTree(cen), 2.5 * BONE_NORMAL_SIGMA,
+                                              output_type="coo_matrix")
+        d.data = np.exp(-0.5 * (d.data / BONE_NORMAL_SIGMA) ** 2)
+        out = d.tocsr() @ fn[src] + 1e-3 * self.vertex_normals() * np.linalg.norm(fn, axis=1).max()
+        return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
+
     def bone_points(self) -> np.ndarray:
-        """(nvert, 3) skull points under each vertex: skin minus thickness along the normal."""
-        return self.vertices - self.thickness[:, None] * self.vertex_normals()
+        """(nvert, 3) skull points under each vertex: skin minus thickness along bone_normals."""
+        return self.vertices - self.thickness[:, None] * self.bone_normals
 
     def replace(self, **changes) -> FaceMesh:
         return dataclasses.replace(self, **changes)

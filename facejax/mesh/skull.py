@@ -323,10 +323,11 @@ def skull_mesh(face: FaceMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The bone surface under the skin, split into cranium/maxilla and mandible.
 
     Returns:
-      bone_vertices (n, 3) m (``face.bone_points()``), faces (m, 3) the skin's triangulation,
-      is_mandible (m,) bool per triangle (mean mandible weight of its vertices > 0.5), so the
-      mandible part can be rotated about ``face.hinge``.
+      bone_vertices (n, 3) m (``face.bone_points()``), faces (m, 3) the skin's triangulation, and
+      is_mandible (n,) bool per bone vertex (mandible weight > 0.5): rotate those vertices about
+      ``face.hinge`` to open the jaw. A triangle belongs to the mandible when all three of its
+      vertices do (``is_mandible[faces].all(axis=1)``); the band of mixed triangles between the
+      two parts is the (soft) gap around the occlusal line.
     """
     bone = face.bone_points()
-    is_mand = face.mandible[face.faces].mean(axis=1) > 0.5
-    return bone, face.faces.copy(), is_mand
+    return bone, np.array(face.faces, dtype=np.int64), face.mandible > 0.5
