@@ -257,3 +257,14 @@ def test_previews(tmp_path, face0):
     assert {"generic-L0_front.png", "generic-L0_profile.png", "generic-L0_maps.png"} <= names
     for p in paths:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
+
+
+def test_unreferenced_vertices_are_dropped(tmp_path, face0):
+    v = np.concatenate([[[0.0, 0.0, 0.3]], face0.vertices])
+    lm = {k: i + 1 for k, i in face0.landmarks.items()}
+    mesh, lms = _write(tmp_path, v, face0.faces + 1, lm)
+    back = load_face(mesh, lms)
+    assert back.nvert == face0.nvert and back.landmarks == face0.landmarks
+    lms.write_text(json.dumps({**lm, "glabella": 0}))
+    with pytest.raises(FacejaxError, match="'glabella' = 0 is a vertex no face uses"):
+        load_face(mesh, lms)

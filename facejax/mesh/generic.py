@@ -1,6 +1,6 @@
 """The bundled generic face: built procedurally, anthropometric, with a mouth slit and eye openings.
 
-``generic_face(level)`` meshes the domain of :mod:`facejax.mesh.shape` once (level 0, ~1000
+``generic_face(level)`` meshes the domain of :mod:`facejax.mesh.shape` once (level 0, ~1.1k
 vertices, every landmark a fixed vertex), then refines by splitting each triangle into four with
 the Loop-subdivision vertex order (originals first, vertex ``n + k`` on edge ``k``) and
 re-evaluates the procedural surface at the new vertices' domain points, so detail stays sharp and
@@ -152,7 +152,7 @@ def domain_mesh(level: int) -> DomainMesh:
 def generic_face(level: int = DEFAULT_LEVEL) -> FaceMesh:
     """The bundled generic face at a Loop-subdivision level.
 
-    Level 0 has ~1000 vertices, level 1 ~4000, level 2 ~16000; landmark indices are the same at
+    Level 0 has ~1.1k vertices, level 1 ~4.4k, level 2 ~17.4k; landmark indices are the same at
     every level. The result is cached: treat its arrays as read-only.
 
     Args:

@@ -11,7 +11,8 @@ Landmark files are JSON objects mapping a landmark to a vertex index, where the 
 iBUG 300-W index (``"0"`` ... ``"67"``), an iBUG key (``"ibug08"``) or an anatomical name
 (``"pronasale"``); a JSON list of 68 integers is read as the iBUG points in order. Indices refer to
 the file's own vertex order (for STL, which has no shared vertices, to the order of first
-appearance after merging duplicates).
+appearance after merging duplicates). Vertices that no face uses are dropped and the landmarks
+renumbered with them, so the returned FaceMesh's indices may differ from the file's.
 """
 
 from __future__ import annotations
@@ -216,6 +217,23 @@ def _units_scale(vertices: np.ndarray, lm: dict[str, int], units: str | None, wh
     return UNITS[units]
 
 
+def _drop_unreferenced(v, f, uv, lm, landmarks_path):
+    """Remove vertices no face uses (renumbering faces and landmarks); refuse landmarks on them."""
+    used = np.zeros(len(v), bool)
+    used[f.ravel()] = True
+    if used.all():
+        return v, f, uv, lm
+    bad = [k for k, i in lm.items() if not used[i]]
+    if bad:
+        raise FacejaxError(
+            f"landmark file {landmarks_path}: landmark '{bad[0]}' = {lm[bad[0]]} is a vertex no "
+            "face uses"
+        )
+    new = np.cumsum(used) - 1
+    uv = uv[used] if uv is not None else None
+    return v[used], new[f], uv, {k: int(new[i]) for k, i in lm.items()}
+
+
 def load_face(mesh_path, landmarks_path, units: str | None = None) -> FaceMesh:
     """Load a face mesh and its landmark file into an annotated :class:`FaceMesh`.
 
@@ -249,6 +267,7 @@ def load_face(mesh_path, landmarks_path, units: str | None = None) -> FaceMesh:
         if not stl:
             lm = {k: int(remap[i]) for k, i in lm.items()}
     check_surface(v, f, where)
+    v, f, uv, lm = _drop_unreferenced(v, f, uv, lm, landmarks_path)
     scale = _units_scale(v, lm, units, where)
     return annotate_face(v * scale, f, lm, uv=uv, texture=tex, name=mesh_path.stem)
 

@@ -213,7 +213,6 @@ def _jaw_curve(outline_pts: np.ndarray) -> np.ndarray:
     # the chin to the left; the loop starts under the chin going toward +p.
     order = np.concatenate([np.arange(n // 2, n), np.arange(0, n // 2 + 1)])
     seq = off[order]
-    seq = seq[np.abs(seq[:, 0]) > -1]  # keep all; cut by height below
     below = seq[:, 1] < S.Y_EYE - 0.003
     first, last = np.argmax(below), len(below) - np.argmax(below[::-1]) - 1
     seq = seq[first:last + 1]
