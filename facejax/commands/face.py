@@ -1,0 +1,879 @@
+"""``facejax info`` and ``facejax demo``: the face model's figures, and its tissue under gravity.
+
+Every face command picks its face with the same options (:func:`add_face_arguments`,
+:func:`face_from_args`): ``--level N`` for the bundled generic face at Loop level N, or
+``--mesh FILE --landmarks FILE [--units m|cm|mm]`` for an imported one.
+
+``facejax demo`` drops the face's soft tissue under gravity with the skull held fixed
+(implicit Euler at the frame step ``1/fps``, rolled out in chunks of frames so that progress can
+be shown), solves the static equilibrium for comparison, and writes a results folder:
+
+  config.json          everything needed to reproduce the run (face, tissue, integrator, versions)
+  summary.json         model figures, sag statistics (mm), landmark sag, wall times
+  landmarks3d.csv      frame,time,landmark,x,y,z: the iBUG-68 points at every frame (m, face frame)
+  sag.png              equilibrium skin sag over the face (front and profile, colour bar in mm)
+  sag_curve.png        max / mean skin sag against time, equilibrium values dashed
+  video.mp4            the textured skin beside the skin coloured by displacement
+  contact_sheet.png    frames of the video
+  face_final.obj/.glb  the final skin with its texture (the OBJ with .mtl and .png beside it)
+  preview_*.png        shaded previews of the final skin (facejax.mesh.preview)
+
+Overwrite policy: the folder is built under a temporary name beside ``--out`` and renamed onto
+it only when every file is written, so ``--out`` always holds one complete run. An existing
+``--out`` is replaced only when it is empty or an earlier facejax results folder (it has a
+``config.json`` written by a facejax command); any other existing path is refused unless
+``--force`` is given, so a mistyped ``--out`` never deletes unrelated files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+from facejax.errors import FacejaxError
+
+MIN_LEVEL, MAX_LEVEL = 0, 3
+UNITS = ("m", "cm", "mm")
+DEFAULT_OUT = "results/demo"
+# Named landmarks whose sag the demo reports (those the face has).
+SAG_LANDMARKS = (
+    "pronasale", "subnasale", "labrale_superius", "stomion", "labrale_inferius", "cheilion_l",
+    "cheilion_r", "pogonion", "gnathion", "menton", "malar_l", "malar_r", "gonion_l", "gonion_r",
+    "nasion", "glabella",
+)
+CMAP = "viridis"
+
+
+# ----------------------------------------------------------------------------- face options
+
+
+def add_face_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the face-selection options every face command shares."""
+    from facejax.mesh import DEFAULT_LEVEL
+
+    g = parser.add_argument_group(
+        "face", "the bundled generic face (--level), or an imported one (--mesh with --landmarks)")
+    g.add_argument("--level", type=int, metavar="N",
+                   help=f"Loop-subdivision level of the generic face, {MIN_LEVEL}-{MAX_LEVEL} "
+                        f"(default {DEFAULT_LEVEL}; 0 ~1.1k, 1 ~4.4k, 2 ~17k, 3 ~69k vertices)")
+    g.add_argument("--mesh", metavar="FILE",
+                   help="import a face mesh (OBJ, PLY, STL, GLB, glTF, OFF); needs --landmarks")
+    g.add_argument("--landmarks", metavar="FILE",
+                   help="landmark JSON for --mesh: landmark name or iBUG index -> vertex index")
+    g.add_argument("--units", metavar="UNIT",
+                   help="length unit of --mesh: m, cm or mm (default m; a face whose size reads "
+                        "as cm or mm is refused with a hint)")
+
+
+def face_spec(args: argparse.Namespace) -> dict:
+    """Validate the face options; return ``{"level": N}`` or ``{"mesh", "landmarks", "units"}``."""
+    from facejax.mesh import DEFAULT_LEVEL
+
+    mesh, landmarks = getattr(args, "mesh", None), getattr(args, "landmarks", None)
+    level, units = getattr(args, "level", None), getattr(args, "units", None)
+    if mesh is None and landmarks is None:
+        if units is not None:
+            raise FacejaxError("--units applies to an imported face: give it with --mesh")
+        level = DEFAULT_LEVEL if level is None else level
+        if not MIN_LEVEL <= level <= MAX_LEVEL:
+            raise FacejaxError(
+                f"--level must be in {MIN_LEVEL}-{MAX_LEVEL} (Loop level of the generic face), "
+                f"got {level}")
+        return {"level": int(level)}
+    if mesh is None or landmarks is None:
+        given, missing = ("--mesh", "--landmarks") if mesh is not None else ("--landmarks",
+                                                                             "--mesh")
+        raise FacejaxError(f"{given} needs {missing}: an imported face is given by both")
+    if level is not None:
+        raise FacejaxError("--level selects the generic face; it cannot be combined with --mesh")
+    if units is not None and units not in UNITS:
+        raise FacejaxError(f"--units must be one of {', '.join(UNITS)}, got {units!r}")
+    for opt, p in (("--mesh", mesh), ("--landmarks", landmarks)):
+        if not Path(p).is_file():
+            what = "is not a file" if Path(p).exists() else "does not exist"
+            raise FacejaxError(f"{opt} {p} {what}")
+    return {"mesh": str(Path(mesh).resolve()), "landmarks": str(Path(landmarks).resolve()),
+            "units": units}
+
+
+def load_spec(spec: dict):
+    """The :class:`~facejax.mesh.FaceMesh` a :func:`face_spec` describes."""
+    from facejax import mesh as M
+
+    if "level" in spec:
+        return M.generic_face(spec["level"])
+    return M.load_face(spec["mesh"], spec["landmarks"], spec["units"])
+
+
+def face_from_args(args: argparse.Namespace):
+    """The :class:`~facejax.mesh.FaceMesh` the face options of ``args`` select."""
+    return load_spec(face_spec(args))
+
+
+# ----------------------------------------------------------------------------- model figures
+
+
+@dataclasses.dataclass
+class Built:
+    face: object
+    params: object
+    lattice: object
+    model: object
+    stable_dt: float
+    times: dict
+
+
+def build(spec: dict, dtype=None) -> Built:
+    """Face, lattice, model and stable explicit step, with wall times."""
+    import numpy as np
+
+    from facejax.face import build_face_model
+    from facejax.integrate import stable_time_step
+    from facejax.tissue.lattice import TissueParams, build_lattice
+
+    times = {}
+    t = time.perf_counter()
+    face = load_spec(spec)
+    times["face_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    params = TissueParams()
+    lattice = build_lattice(face, params)
+    model = build_face_model(face, params, lattice=lattice, dtype=dtype or np.float32)
+    times["lattice_model_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    dt = float(stable_time_step(model))
+    times["stable_dt_s"] = time.perf_counter() - t
+    return Built(face, params, lattice, model, dt, times)
+
+
+def figures(b: Built) -> dict:
+    """The model's figures (the JSON of ``facejax info``)."""
+    import numpy as np
+
+    from facejax.tissue.lattice import LAYER_NAMES, NLAYER
+
+    face, lat, model = b.face, b.lattice, b.model
+    th = np.asarray(lat.thickness) * 1e3
+    lm = face.landmarks
+    height = None
+    if "nasion" in lm and "gnathion" in lm:
+        height = float(np.linalg.norm(face.vertices[lm["nasion"]] - face.vertices[lm["gnathion"]]))
+    lo, hi = face.vertices.min(0), face.vertices.max(0)
+    edges = face.vertices[face.faces[:, [1, 2, 0]]] - face.vertices[face.faces]
+    mass = np.asarray(model.node_mass, np.float64)
+    return {
+        "face": face.name,
+        "level": int(face.level),
+        "surface_vertices": int(face.nvert),
+        "triangles": int(face.nface),
+        "landmarks": len(lm),
+        "ibug68": all(f"ibug{i:02d}" in lm for i in range(68)),
+        "nodes": int(model.nnode),
+        "free_nodes": int(model.nfree),
+        "bone_nodes": int(model.nnode - model.nfree),
+        "free_coordinates": int(3 * model.nfree),
+        "springs": int(lat.nspring),
+        "elements": int(lat.nprism),
+        "element_type": "prism",
+        "layers": int(NLAYER),
+        "layer_names": list(LAYER_NAMES),
+        "layer_modulus_pa": [float(v) for v in np.asarray(model.layer_modulus)],
+        "total_mass_kg": float(mass.sum()),
+        "stable_dt_s": float(b.stable_dt),
+        "thinned_vertices": int(lat.thinned),
+        "spring_fit_error": float(lat.fit_error),
+        "tissue_thickness_mm": {"min": float(th.min()), "median": float(np.median(th)),
+                                "max": float(th.max())},
+        "mean_edge_mm": float(np.linalg.norm(edges, axis=2).mean() * 1e3),
+        "face_height_m": height,
+        "bbox_m": {"min": [float(v) for v in lo], "max": [float(v) for v in hi]},
+        "dtype": str(np.asarray(model.rest).dtype),
+    }
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, list):
+        return ", ".join(_fmt(x) for x in v)
+    return str(v)
+
+
+def figures_table(fig: dict, title: str):
+    from rich.table import Table
+
+    t = Table(title=title, show_header=True, header_style="bold")
+    t.add_column("quantity")
+    t.add_column("value", justify="right")
+    th = fig["tissue_thickness_mm"]
+    rows = [
+        ("face", fig["face"]),
+        ("Loop level", fig["level"]),
+        ("surface vertices / triangles", f"{fig['surface_vertices']:,} / {fig['triangles']:,}"),
+        ("landmarks", f"{fig['landmarks']} (iBUG-68: {_fmt(fig['ibug68'])})"),
+        ("nodes (free + bone)", f"{fig['nodes']:,} ({fig['free_nodes']:,} + "
+                                f"{fig['bone_nodes']:,})"),
+        ("free coordinates", f"{fig['free_coordinates']:,}"),
+        ("springs", f"{fig['springs']:,}"),
+        ("elements (prisms)", f"{fig['elements']:,}"),
+        ("tissue layers", f"{fig['layers']}: {', '.join(fig['layer_names'])}"),
+        ("layer moduli", ", ".join(f"{v / 1e3:g} kPa" for v in fig["layer_modulus_pa"])),
+        ("tissue thickness min / median / max",
+         f"{th['min']:.1f} / {th['median']:.1f} / {th['max']:.1f} mm"),
+        ("thinned vertices", f"{fig['thinned_vertices']:,}"),
+        ("spring fit error (relative)", f"{fig['spring_fit_error']:.3f}"),
+        ("mean edge length", f"{fig['mean_edge_mm']:.2f} mm"),
+        ("face height (nasion-gnathion)",
+         "-" if fig["face_height_m"] is None else f"{fig['face_height_m'] * 1e3:.1f} mm"),
+        ("soft-tissue mass", f"{fig['total_mass_kg'] * 1e3:.1f} g"),
+        ("stable explicit time step", f"{fig['stable_dt_s'] * 1e6:.2f} µs"),
+        ("dtype", fig["dtype"]),
+    ]
+    for k, v in rows:
+        t.add_row(k, str(v))
+    return t
+
+
+# ----------------------------------------------------------------------------- registration
+
+
+def _number(name):
+    """An argparse type for a float (range checks come later, as one-line FacejaxErrors)."""
+    def parse(text):
+        try:
+            return float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+    return parse
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "info", help="build a face model and print its figures",
+        description="Build the face, its tissue lattice and model, and print their figures "
+                    "(vertices, nodes, springs, prisms, mass, stable time step).")
+    add_face_arguments(p)
+    p.add_argument("--json", action="store_true", help="print only a JSON object")
+    p.set_defaults(handler=cmd_info)
+
+    d = subparsers.add_parser(
+        "demo", help="drop the face's tissue under gravity and write a results folder",
+        description="Drop the face's soft tissue under gravity with the skull fixed (implicit "
+                    "Euler at the frame step 1/fps), solve the static equilibrium for comparison, "
+                    "and write config.json, summary.json, landmarks3d.csv, sag plots, a video, a "
+                    "contact sheet, the final mesh (OBJ, GLB) and previews. The folder is built "
+                    "beside --out and renamed onto it on success; an existing --out is replaced "
+                    "only if it is empty or an earlier facejax results folder (else pass "
+                    "--force).")
+    d.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+                   help=f"results folder (default {DEFAULT_OUT})")
+    add_face_arguments(d)
+    d.add_argument("--duration", type=_number("--duration"), default=1.0, metavar="S",
+                   help="simulated time, s (default 1.0)")
+    d.add_argument("--fps", type=_number("--fps"), default=30.0, metavar="F",
+                   help="frames per second of the rollout and the video; the time step is 1/F "
+                        "(default 30)")
+    d.add_argument("--size", type=int, default=480, metavar="PX",
+                   help="height and width of each video panel, pixels (default 480)")
+    d.add_argument("--force", action="store_true",
+                   help="replace --out even if it is not a facejax results folder")
+    d.set_defaults(handler=cmd_demo)
+
+
+# ----------------------------------------------------------------------------- info
+
+
+def _err_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def cmd_info(args) -> int:
+    from rich.console import Console
+
+    spec = face_spec(args)
+    with _err_console().status("building the face model", spinner="dots"):
+        b = build(spec)
+    fig = figures(b)
+    if args.json:
+        print(json.dumps(fig, indent=2))
+        return 0
+    Console().print(figures_table(fig, f"facejax face model: {fig['face']}"))
+    return 0
+
+
+# ----------------------------------------------------------------------------- demo
+
+
+def _check_out(out: Path, force: bool) -> None:
+    if not out.exists() and not out.is_symlink():
+        return
+    if out.is_symlink() or not out.is_dir():
+        raise FacejaxError(f"--out {out} exists and is not a folder; choose another path")
+    if force or not any(out.iterdir()):
+        return
+    cfg = out / "config.json"
+    try:
+        ok = isinstance(json.loads(cfg.read_text()).get("command"), str)
+    except (OSError, ValueError, AttributeError):
+        ok = False
+    if not ok:
+        raise FacejaxError(
+            f"--out {out} is a non-empty folder that is not a facejax results folder; choose "
+            "another path or pass --force to replace it")
+
+
+def _chunk_size(nframe: int, chunks: int = 15) -> int:
+    """The largest divisor of ``nframe`` at most ``nframe / chunks``: equal chunks, one compile."""
+    target = max(1, nframe // chunks)
+    return max(d for d in range(1, target + 1) if nframe % d == 0)
+
+
+def _versions() -> dict:
+    import platform
+
+    import equinox
+    import jax
+    import jaxlib
+    import numpy as np
+
+    from facejax import __version__
+
+    return {"facejax": __version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+            "equinox": equinox.__version__, "numpy": np.__version__,
+            "python": platform.python_version(), "backend": jax.default_backend(),
+            "device": str(jax.devices()[0].device_kind)}
+
+
+def _compiled(fn, *args):
+    """``(callable, compile seconds)``: ahead-of-time compile of a jitted ``fn`` for ``args``."""
+    t = time.perf_counter()
+    try:
+        c = fn.lower(*args).compile()
+    except Exception:  # not AOT-compilable here: compile on the first call instead
+        return fn, None
+    return c, time.perf_counter() - t
+
+
+def _diverged(err: Exception) -> FacejaxError:
+    first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    if "diverged" in str(err):
+        return FacejaxError("simulation diverged (non-finite positions); try a higher --fps")
+    return FacejaxError(f"simulation failed: {first}")
+
+
+def cmd_demo(args) -> int:
+    import numpy as np
+    from rich.console import Console
+
+    from facejax.face import Controls, FaceState, skin_positions
+    from facejax.integrate import (
+        ImplicitEuler,
+        check_time_step,
+        constant_controls,
+        equilibrium,
+        simulate,
+    )
+
+    spec = face_spec(args)
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise FacejaxError(f"--duration must be a positive number of seconds, got {args.duration}")
+    if not (math.isfinite(args.fps) and 0 < args.fps <= 1000):
+        raise FacejaxError(f"--fps must be in (0, 1000], got {args.fps}")
+    if not 64 <= args.size <= 2048:
+        raise FacejaxError(f"--size must be in 64-2048 pixels, got {args.size}")
+    nframe = int(round(args.duration * args.fps))
+    if nframe < 1:
+        raise FacejaxError(
+            f"--duration {args.duration} s at --fps {args.fps} gives no frame; make it at least "
+            f"{1 / args.fps:.3g} s")
+    out = Path(args.out)
+    _check_out(out, args.force)
+    dt = 1.0 / args.fps
+    t_start = time.perf_counter()
+    console = Console()
+    timings: dict[str, float | None] = {}
+
+    with _progress(console) as prog:
+        task = prog.add_task("building face, lattice and model", total=None)
+        b = build(spec)
+        timings["build_s"] = sum(b.times.values())
+        timings.update({f"build_{k}": v for k, v in b.times.items()})
+        model = b.model
+        fig = figures(b)
+        prog.update(task, total=1, completed=1)
+
+        integ = ImplicitEuler(dt)
+        check_time_step(model, integ)
+        controls = Controls.zeros(model)
+        chunk = _chunk_size(nframe)
+        ctrl = constant_controls(controls, chunk)
+        state = FaceState.rest(model)
+        task = prog.add_task("compiling the rollout", total=None)
+        # Every chunk has the same length, so the rollout compiles once (None: it could not be
+        # compiled ahead of time and the first chunk's time includes its compilation).
+        step_fn, timings["compile_s"] = _compiled(simulate, model, state, ctrl, integ)
+        prog.update(task, total=1, completed=1)
+
+        skin0 = np.asarray(skin_positions(model, model.rest), np.float64)
+        frames = [skin0]
+        times = [0.0]
+        task = prog.add_task(f"rollout, {nframe} frames of {dt * 1e3:.1f} ms", total=nframe)
+        t = time.perf_counter()
+        try:
+            for _ in range(nframe // chunk):
+                state, traj = step_fn(model, state, ctrl, integ)
+                frames.extend(np.asarray(skin_positions(model, x), np.float64)
+                              for x in np.asarray(traj.x))
+                times.extend(float(v) for v in np.asarray(traj.t))
+                prog.advance(task, chunk)
+        except (RuntimeError, ValueError) as err:
+            raise _diverged(err) from None
+        timings["rollout_s"] = time.perf_counter() - t
+
+        task = prog.add_task("static equilibrium", total=None)
+        eq_fn, timings["equilibrium_compile_s"] = _compiled(equilibrium, model, controls)
+        t = time.perf_counter()
+        try:
+            eq = eq_fn(model, controls)
+            eq_skin = np.asarray(skin_positions(model, eq.x), np.float64)
+        except (RuntimeError, ValueError) as err:
+            raise _diverged(err) from None
+        timings["equilibrium_s"] = time.perf_counter() - t
+        prog.update(task, total=1, completed=1)
+        frames = np.stack(frames)
+        times = np.asarray(times)
+        if not (np.all(np.isfinite(frames)) and np.all(np.isfinite(eq_skin))):
+            raise FacejaxError("simulation diverged (non-finite positions); try a higher --fps")
+
+        summary = _summary(b, fig, frames, times, eq_skin, timings, args, nframe)
+        config = _config(spec, b, integ, args, nframe, chunk)
+        from facejax.atomic import atomic_path
+
+        with atomic_path(out) as tmp:
+            tmp.mkdir(parents=True)
+            task = prog.add_task("rendering video", total=len(frames))
+            t = time.perf_counter()
+            _write_media(tmp, b.face, frames, times, eq_skin, args,
+                         lambda: prog.advance(task))
+            timings["render_s"] = time.perf_counter() - t
+            task = prog.add_task("writing results", total=None)
+            t = time.perf_counter()
+            _write_landmarks_csv(tmp / "landmarks3d.csv", b.face, frames, times)
+            timings["write_s"] = time.perf_counter() - t
+            timings["total_s"] = time.perf_counter() - t_start
+            summary["timings_s"] = {k: (None if v is None else round(v, 4))
+                                    for k, v in timings.items()}
+            summary["files"] = sorted(p.name for p in tmp.iterdir()) + ["config.json",
+                                                                        "summary.json"]
+            summary["files"] = sorted(set(summary["files"]))
+            from facejax.atomic import write_json
+
+            write_json(tmp / "summary.json", summary)
+            write_json(tmp / "config.json", config)  # last: marks the folder as a facejax result
+            prog.update(task, total=1, completed=1)
+    console.print(_summary_table(summary))
+    print(f"results: {out}")  # plain print: a long path is never truncated or wrapped
+    return 0
+
+
+def _progress(console):
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        SpinnerColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    return Progress(SpinnerColumn(finished_text="[green]✓"), TextColumn("{task.description}"),
+                    BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
+                    console=console, transient=False)
+
+
+# ----------------------------------------------------------------------------- demo outputs
+
+
+def _stats(d_mm):
+    import numpy as np
+
+    return {"max": float(np.max(d_mm)), "mean": float(np.mean(d_mm)),
+            "median": float(np.median(d_mm))}
+
+
+def _summary(b, fig, frames, times, eq_skin, timings, args, nframe) -> dict:
+    import numpy as np
+
+    rest = frames[0]
+    disp = np.linalg.norm(frames - rest, axis=2) * 1e3  # (nframe + 1, nvert) mm
+    d_end, d_eq = disp[-1], np.linalg.norm(eq_skin - rest, axis=1) * 1e3
+    diff = np.linalg.norm(frames[-1] - eq_skin, axis=1) * 1e3
+    lm = b.face.landmarks
+    named = {}
+    for name in SAG_LANDMARKS:
+        if name in lm:
+            i = lm[name]
+            named[name] = {
+                "rollout_mm": float(d_end[i]),
+                "equilibrium_mm": float(d_eq[i]),
+                "equilibrium_vector_mm": [float(v) for v in (eq_skin[i] - rest[i]) * 1e3],
+            }
+    dy_eq = (eq_skin[:, 1] - rest[:, 1]) * 1e3
+    rollout = timings["rollout_s"]
+    return {
+        "command": "facejax demo",
+        "model": fig,
+        "duration_s": float(args.duration),
+        "simulated_time_s": float(times[-1]),
+        "frames": int(nframe),
+        "fps": float(args.fps),
+        "dt_s": 1.0 / args.fps,
+        "integrator": "implicit",
+        "sag_mm": {
+            "rollout_end": _stats(d_end),
+            "equilibrium": _stats(d_eq),
+            "rollout_vs_equilibrium": {
+                "max": float(diff.max()), "mean": float(diff.mean()),
+                "relative_max": float(diff.max() / max(d_eq.max(), 1e-12)),
+            },
+            "equilibrium_mean_vertical": float(dy_eq.mean()),
+            "max_over_time": float(disp.max()),
+            "max_vertex_equilibrium": int(np.argmax(d_eq)),
+        },
+        "sag_curve_mm": {"time_s": [float(v) for v in times],
+                         "max": [float(v) for v in disp.max(1)],
+                         "mean": [float(v) for v in disp.mean(1)]},
+        "landmark_sag": named,
+        "real_time_factor": float(times[-1] / rollout) if rollout > 0 else None,
+        "real_time_factor_note": "simulated seconds per wall-clock second of the rollout "
+                                 "(compile excluded); > 1 is faster than real time",
+        "wall_s_per_frame": float(rollout / nframe),
+    }
+
+
+def _config(spec, b, integ, args, nframe, chunk) -> dict:
+    import datetime
+
+    import numpy as np
+
+    return {
+        "command": "facejax demo",
+        "face": spec,
+        "tissue": dataclasses.asdict(b.params),
+        "integrator": {"name": "implicit",
+                       **{f.name: getattr(integ, f.name) for f in dataclasses.fields(integ)}},
+        "substeps": 1,
+        "dt_s": 1.0 / args.fps,
+        "duration_s": float(args.duration),
+        "fps": float(args.fps),
+        "frames": int(nframe),
+        "chunk_frames": int(chunk),
+        "controls": "zeros (no external load, jaw closed): gravity only, skull fixed",
+        "equilibrium": "facejax.integrate.equilibrium with its default solver, from rest",
+        "dtype": str(np.asarray(b.model.rest).dtype),
+        "video_panel_px": int(args.size),
+        "versions": _versions(),
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    }
+
+
+def _write_landmarks_csv(path: Path, face, frames, times) -> None:
+    """``frame,time,landmark,x,y,z``: the iBUG-68 points (ids 0-67) at every frame, m."""
+    ib = face.ibug68 if all(f"ibug{i:02d}" in face.landmarks for i in range(68)) else None
+    with open(path, "w") as fh:
+        fh.write("frame,time,landmark,x,y,z\n")
+        if ib is None:
+            return
+        for k, (t, x) in enumerate(zip(times, frames, strict=True)):
+            p = x[ib]
+            fh.writelines(f"{k},{t:.6f},{i},{p[i, 0]:.9g},{p[i, 1]:.9g},{p[i, 2]:.9g}\n"
+                          for i in range(68))
+
+
+def _nice_max(v: float) -> float:
+    """A round upper end for a colour scale (1, 1.5, 2, 2.5, 3, 4, 5, 6, 8 × 10^k) ≥ v."""
+    if not v > 0:
+        return 1.0
+    e = math.floor(math.log10(v))
+    for m in (1, 1.5, 2, 2.5, 3, 4, 5, 6, 8, 10):
+        if m * 10**e >= v * (1 - 1e-9):
+            return m * 10**e
+    return 10 ** (e + 1)
+
+
+def _write_media(tmp: Path, face, frames, times, eq_skin, args, tick) -> None:
+    import numpy as np
+
+    from facejax.mesh import save_mesh
+    from facejax.mesh.preview import write_previews
+    from facejax.render import contact_sheet
+    from facejax.vision.video import write_video
+
+    rest = frames[0]
+    disp = np.linalg.norm(frames - rest, axis=2) * 1e3
+    d_eq = np.linalg.norm(eq_skin - rest, axis=1) * 1e3
+    vmax = _nice_max(max(float(disp.max()), float(d_eq.max())))
+    _plot_sag(tmp / "sag.png", face, rest, d_eq, vmax)
+    _plot_curve(tmp / "sag_curve.png", times, disp, d_eq)
+
+    draw = _FramePainter(face, args.size, vmax)
+    video = []
+    for k in range(len(frames)):
+        video.append(draw(frames[k], disp[k], times[k]))
+        tick()
+    write_video(tmp / "video.mp4", video, fps=args.fps)
+    # Contact sheet at 3/4 size without the title bar: the first four frames (the tissue settles
+    # within a few frames) and four more evenly spaced to the end.
+    n = len(video)
+    pick = np.unique(np.concatenate([np.arange(min(4, n)),
+                                     np.linspace(min(4, n - 1), n - 1, 4).round()]).astype(int))
+    cells = [_scale(video[i][draw.HEADER:], 0.75) for i in pick]
+    labels = [f"frame {i}   t = {times[i]:.3f} s   max sag {disp[i].max():.3f} mm" for i in pick]
+    _write_png(tmp / "contact_sheet.png", contact_sheet(cells, ncols=2, labels=labels))
+
+    final = frames[-1]
+    save_mesh(final, face.faces, tmp / "face_final.obj", uv=face.uv, texture=face.texture)
+    save_mesh(final, face.faces, tmp / "face_final.glb", uv=face.uv, texture=face.texture)
+    write_previews(face.replace(vertices=final, name="preview"), tmp, landmarks=False)
+
+
+def _scale(img, factor: float):
+    import cv2
+
+    h, w = img.shape[:2]
+    return cv2.resize(img, (int(w * factor), int(h * factor)), interpolation=cv2.INTER_AREA)
+
+
+def _write_png(path: Path, rgb) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), rgb[:, :, ::-1]):
+        raise FacejaxError(f"cannot write {path}")
+
+
+def _front_order(v, f, axis: int, sign: float):
+    """Triangles facing a viewer on ``sign`` × ``axis``, far to near (painter's order)."""
+    import numpy as np
+
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    depth = sign * tri[:, :, axis].mean(1)
+    keep = sign * n[:, axis] > 0
+    order = np.argsort(depth)
+    return f[order[keep[order]]]
+
+
+# Landmarks marked on sag.png: name -> (label offset in points, horizontal alignment) per view.
+_SAG_MARKS = {
+    "front": {"pronasale": ((9, -3), "left"), "stomion": ((0, 9), "center"),
+              "cheilion_r": ((-9, -3), "right"), "cheilion_l": ((9, -3), "left"),
+              "pogonion": ((0, -14), "center")},
+    "right profile": {"pronasale": ((-9, 6), "right"), "stomion": ((-9, -3), "right"),
+                      "pogonion": ((-9, -6), "right")},
+}
+
+
+def _plot_sag(path: Path, face, rest, d_eq, vmax: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.tri as mtri
+
+    fig, axs = plt.subplots(1, 2, figsize=(11, 6.2), layout="constrained",
+                            gridspec_kw={"width_ratios": [1.0, 0.9]})
+    # (title, horizontal coordinate, depth axis, viewer side, x label)
+    views = (("front", 0, 2, +1.0, "x (m), subject's left →"),
+             ("right profile", 2, 0, -1.0, "z (m), forward →"))
+    im = None
+    for ax, (name, hx, axis, sign, xlabel) in zip(axs, views, strict=True):
+        f = _front_order(rest, face.faces, axis, sign)
+        tri = mtri.Triangulation(rest[:, hx], rest[:, 1], f)
+        im = ax.tripcolor(tri, d_eq, shading="gouraud", cmap=CMAP, vmin=0.0, vmax=vmax)
+        for lname, (offset, ha) in _SAG_MARKS[name].items():
+            if lname not in face.landmarks:
+                continue
+            i = face.landmarks[lname]
+            ax.plot(rest[i, hx], rest[i, 1], "o", ms=4.5, mfc="white", mec="k", mew=0.8)
+            ax.annotate(f"{lname} {d_eq[i]:.3f} mm", (rest[i, hx], rest[i, 1]), xytext=offset,
+                        textcoords="offset points", ha=ha, va="center", fontsize=8,
+                        color="white", bbox={"boxstyle": "round,pad=0.2", "fc": (0, 0, 0, 0.6),
+                                             "ec": "none"})
+        ax.set_aspect("equal")
+        ax.set_title(name)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("y (m), up")
+        ax.set_facecolor((0.94, 0.94, 0.94))
+    cb = fig.colorbar(im, ax=axs, shrink=0.8)
+    cb.set_label("skin displacement |Δx| at static equilibrium (mm)")
+    fig.suptitle(f"Skin sag under gravity, skull fixed ({face.name}): max {d_eq.max():.3f} mm, "
+                 f"mean {d_eq.mean():.3f} mm", fontsize=12)
+    fig.savefig(path, dpi=130, facecolor="white")
+    plt.close(fig)
+
+
+def _plot_curve(path: Path, times, disp, d_eq) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ms = 3 if len(times) <= 40 else 0
+    ax.plot(times, disp.max(1), "-o", ms=ms, color="tab:red", label="max over the skin")
+    ax.plot(times, disp.mean(1), "-o", ms=ms, color="tab:blue", label="mean over the skin")
+    # Dashed and on top: the rollout settles onto these lines.
+    ax.axhline(d_eq.max(), color="darkred", ls="--", lw=1.4, zorder=3,
+               label=f"static equilibrium, max ({d_eq.max():.3f} mm)")
+    ax.axhline(d_eq.mean(), color="navy", ls="--", lw=1.4, zorder=3,
+               label=f"static equilibrium, mean ({d_eq.mean():.3f} mm)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("skin displacement from rest (mm)")
+    dt = float(times[1] - times[0]) if len(times) > 1 else 0.0
+    ax.set_title(f"Tissue settling under gravity (implicit Euler, dt = {dt * 1e3:.1f} ms, "
+                 "skull fixed)", fontsize=11)
+    ax.set_xlim(0, max(float(times[-1]), 1e-9))
+    ax.set_ylim(0, 1.12 * max(float(disp.max()), float(d_eq.max()), 1e-9))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8.5)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130, facecolor="white")
+    plt.close(fig)
+
+
+class _FramePainter:
+    """One video frame: a title bar over the textured skin and the skin coloured by |Δx|."""
+
+    HEADER = 40
+
+    def __init__(self, face, size: int, vmax: float):
+        import matplotlib
+        import numpy as np
+
+        from facejax.render import Renderer
+        from facejax.vision.camera import frontal_camera
+
+        self.face, self.size, self.vmax = face, size, vmax
+        lo, hi = face.vertices.min(0), face.vertices.max(0)
+        target = (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2]))
+        extent = 1.15 * max(hi[0] - lo[0], hi[1] - lo[1])
+        fov = 25.0
+        dist = 0.5 * extent / math.tan(math.radians(fov / 2)) + 0.5 * (hi[2] - lo[2])
+        cam = frontal_camera(size, size, distance=dist, fov_deg=fov, target=target)
+        self.renderer = Renderer(cam, background=(245, 245, 245), supersample=2)
+        self.cmap = matplotlib.colormaps[CMAP]
+        self.eyes = _eyes(face)
+        self.np = np
+
+    def __call__(self, skin, d_mm, t):
+        import cv2
+
+        from facejax.render import Mesh
+
+        np, face, s, hh = self.np, self.face, self.size, self.HEADER
+        tex = Mesh(skin, face.faces, uv=face.uv, texture=face.texture)
+        col = self.cmap(np.clip(d_mm / self.vmax, 0, 1))[:, :3]
+        heat = Mesh(skin, face.faces, colors=col, specular=0.0)
+        left = self.renderer.render([tex, *self.eyes])
+        right = self._colour_bar(np.ascontiguousarray(self.renderer.render([heat, *self.eyes])))
+        img = np.full((s + hh, 2 * s, 3), 255, np.uint8)
+        img[hh:, :s], img[hh:, s:] = left, right
+        font, black = cv2.FONT_HERSHEY_SIMPLEX, (0, 0, 0)
+        cv2.putText(img, "tissue under gravity, skull fixed", (10, 26), font, 0.6, black, 1,
+                    cv2.LINE_AA)
+        text = f"t = {t:.3f} s    max sag {d_mm.max():.3f} mm"
+        (tw, _), _ = cv2.getTextSize(text, font, 0.6, 1)
+        cv2.putText(img, text, (2 * s - tw - 10, 26), font, 0.6, black, 1, cv2.LINE_AA)
+        for x, caption in ((0, "textured skin"), (s, "displacement from rest |dx|")):
+            cv2.putText(img, caption, (x + 10, s + hh - 12), font, 0.5, (70, 70, 70), 1,
+                        cv2.LINE_AA)
+        cv2.line(img, (s, hh), (s, s + hh), (200, 200, 200), 1)
+        cv2.line(img, (0, hh - 1), (2 * s, hh - 1), (200, 200, 200), 1)
+        return img
+
+    def _colour_bar(self, img):
+        import cv2
+
+        np, s = self.np, self.size
+        x0, w, y0, y1 = s - 34, 14, int(0.18 * s), int(0.82 * s)
+        ramp = np.linspace(1, 0, y1 - y0)
+        bar = (255 * self.cmap(ramp)[:, :3]).astype(np.uint8)
+        img[y0:y1, x0:x0 + w] = bar[:, None]
+        cv2.rectangle(img, (x0 - 1, y0 - 1), (x0 + w, y1), (60, 60, 60), 1)
+        font = cv2.FONT_HERSHEY_SIMPLEX
+        for frac in (0.25, 0.75):
+            y = int(y1 - frac * (y1 - y0))
+            cv2.line(img, (x0 - 3, y), (x0 - 1, y), (60, 60, 60), 1)
+        for frac in (0.0, 0.5, 1.0):
+            y = int(y1 - frac * (y1 - y0))
+            label = f"{frac * self.vmax:.3g}"
+            cv2.line(img, (x0 - 5, y), (x0 - 1, y), (60, 60, 60), 1)
+            (tw, _), _ = cv2.getTextSize(label, font, 0.4, 1)
+            cv2.putText(img, label, (x0 - 8 - tw, y + 4), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, "mm", (x0 - 4, y0 - 10), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        return img
+
+
+def _eyes(face):
+    """Eyeballs behind the eye openings (from the canthi), so the openings are not holes."""
+    import numpy as np
+
+    from facejax.render import eye_sphere
+
+    lm, v = face.landmarks, face.vertices
+    out = []
+    for side in ("l", "r"):
+        a, b = lm.get(f"endocanthion_{side}"), lm.get(f"exocanthion_{side}")
+        if a is None or b is None:
+            continue
+        width = float(np.linalg.norm(v[a] - v[b]))
+        r = 0.42 * width
+        c = 0.5 * (v[a] + v[b]) - np.array([0.0, 0.0, 0.7 * r])
+        out.append(eye_sphere(c, r, (0.0, 0.0, 1.0), iris_radius=0.48 * r,
+                              pupil_radius=0.2 * r))
+    return out
+
+
+def _summary_table(s: dict):
+    from rich.table import Table
+
+    sag = s["sag_mm"]
+    t = Table(title=f"facejax demo: {s['model']['face']}, {s['frames']} frames, "
+                    f"{s['duration_s']:.3g} s", show_header=False)
+    t.add_column(style="bold")
+    t.add_column(justify="right")
+    t.add_row("skin sag at t_end, max / mean",
+              f"{sag['rollout_end']['max']:.4f} / {sag['rollout_end']['mean']:.4f} mm")
+    t.add_row("skin sag at equilibrium, max / mean",
+              f"{sag['equilibrium']['max']:.4f} / {sag['equilibrium']['mean']:.4f} mm")
+    d = sag["rollout_vs_equilibrium"]
+    t.add_row("rollout vs equilibrium, max / mean",
+              f"{d['max']:.4f} / {d['mean']:.4f} mm ({100 * d['relative_max']:.1f} %)")
+    for name in ("pronasale", "stomion", "pogonion"):
+        if name in s["landmark_sag"]:
+            v = s["landmark_sag"][name]
+            t.add_row(f"  {name}: rollout / equilibrium",
+                      f"{v['rollout_mm']:.4f} / {v['equilibrium_mm']:.4f} mm")
+    tm = s["timings_s"]
+
+    def sec(k):
+        return "-" if tm.get(k) is None else f"{tm[k]:.1f} s"
+
+    t.add_row("build / compile / rollout", f"{sec('build_s')} / {sec('compile_s')} / "
+                                           f"{sec('rollout_s')}")
+    t.add_row("equilibrium (compile + solve)",
+              f"{sec('equilibrium_compile_s')} + {sec('equilibrium_s')}")
+    t.add_row("render / write / total", f"{sec('render_s')} / {sec('write_s')} / {sec('total_s')}")
+    rtf = s["real_time_factor"]
+    t.add_row("real-time factor", "-" if rtf is None else f"{rtf:.3g}× "
+              f"({s['wall_s_per_frame']:.2f} s per frame)")
+    return t
