@@ -16,7 +16,13 @@ import numpy as np
 
 from facejax.mesh.facemesh import FaceMesh
 from facejax.tissue import forces as tf
-from facejax.tissue.lattice import NLAYER, PRISM_TETS, Lattice, TissueParams, build_lattice
+from facejax.tissue.lattice import (
+    NLAYER,
+    Lattice,
+    TissueParams,
+    build_lattice,
+    vertex_coloring,
+)
 
 
 class FaceModel(eqx.Module):
@@ -32,7 +38,6 @@ class FaceModel(eqx.Module):
     spring_ij: jax.Array  # (nspring, 2)
     prism_nodes: jax.Array  # (nprism, 6)
     prism_layer: jax.Array  # (nprism,)
-    prism_tets: jax.Array  # (3, 4)
     node_vertex: jax.Array  # (nfree,) column (surface vertex) of each free node
     # parameters (float arrays)
     spring_rest: jax.Array  # (nspring,) m
@@ -54,6 +59,12 @@ class FaceModel(eqx.Module):
     contact_k: jax.Array  # (nfree,) N/m skull-contact penalty stiffness
     contact_margin: jax.Array  # (nfree,) m, height above bone where the penalty starts
     gravity: jax.Array  # (3,) m/s²
+    # preconditioner data: rest Hessian blocks of each tissue column (not a physical parameter)
+    column_stiffness: jax.Array  # (nvert, 3 * nlayer, 3 * nlayer) N/m
+
+    @property
+    def nlayer(self) -> int:
+        return self.nfree // self.nvert
 
     @property
     def nnode(self) -> int:
@@ -110,10 +121,11 @@ def build_face_model(face: FaceMesh, params: TissueParams = TissueParams(),
     def i(a):
         return jnp.asarray(a, jnp.int32)
 
-    return FaceModel(
+    model = FaceModel(
         nvert=nv, nfree=nfree, spring_ij=i(lat.spring_ij), prism_nodes=i(lat.prism_nodes),
-        prism_layer=i(lat.prism_layer), prism_tets=i(PRISM_TETS), node_vertex=i(lat.node_vertex),
-        spring_rest=f(lat.spring_rest), spring_k_unit=f(lat.spring_k_unit), layer_modulus=f(modulus),
+        prism_layer=i(lat.prism_layer), node_vertex=i(lat.node_vertex),
+        spring_rest=f(lat.spring_rest), spring_k_unit=f(lat.spring_k_unit),
+        layer_modulus=f(modulus),
         biphasic_strain=f(params.biphasic_strain), biphasic_ratio=f(params.biphasic_ratio),
         biphasic_width=f(params.biphasic_width), damping_time=f(params.damping_time),
         mass_damping=f(params.mass_damping),
@@ -121,8 +133,38 @@ def build_face_model(face: FaceMesh, params: TissueParams = TissueParams(),
         node_mass=f(lat.node_mass), rest=f(lat.rest[:nfree]), bone_rest=f(lat.rest[nfree:]),
         bone_normal_rest=f(lat.bone_normal), mandible=f(face.mandible), hinge=f(face.hinge),
         contact_k=f(params.contact_stiffness_ratio * node_k[:nfree]), contact_margin=f(margin),
-        gravity=f(params.gravity),
+        gravity=f(params.gravity), column_stiffness=jnp.zeros((nv, 0, 0), dtype),
     )
+    blocks = column_hessian_blocks(model, vertex_coloring(face.faces, nv))
+    return eqx.tree_at(lambda m: m.column_stiffness, model, blocks)
+
+
+def column_hessian_blocks(model: FaceModel, color: np.ndarray) -> jax.Array:
+    """(nvert, 3L, 3L) diagonal blocks of the rest Hessian of Π, one block per tissue column.
+
+    Exact, from one Hessian–vector product per (colour, coordinate) probe: columns of one colour
+    share no spring or prism, so a probe touching all of them at once does not mix them.
+    The implicit solvers use these blocks as a block-Jacobi preconditioner: the stiff
+    through-thickness couplings of thin layers live inside a column.
+    """
+    nl, nv = model.nlayer, model.nvert
+    nb = 3 * nl
+    controls = Controls.zeros(model)
+    grad = jax.grad(potential_energy, argnums=1)
+    color = jnp.asarray(color)
+    ncolor = int(color.max()) + 1
+
+    @jax.jit
+    def probe(cd):
+        c, d = cd // nb, cd % nb
+        mask = (color == c).astype(model.rest.dtype)
+        p = jnp.zeros((nl, nv, 3), model.rest.dtype).at[d // 3, :, d % 3].set(mask)
+        hp = jax.jvp(lambda x: grad(model, x, controls), (model.rest,), (p.reshape(-1, 3),))[1]
+        return hp.reshape(nl, nv, 3).transpose(1, 0, 2).reshape(nv, nb) * mask[:, None]
+
+    cols = jax.lax.map(probe, jnp.arange(ncolor * nb))  # (ncolor * nb, nv, nb)
+    blocks = cols.reshape(ncolor, nb, nv, nb).sum(0)  # (d, v, row)
+    return jnp.transpose(blocks, (1, 2, 0))
 
 
 # ----------------------------------------------------------------------------- stages
@@ -158,7 +200,7 @@ def tissue_energy(model: FaceModel, x: jax.Array, bone: jax.Array) -> jax.Array:
     e_spring = tf.spring_energy(xa, model.spring_ij, model.spring_rest, model.spring_k(),
                                 model.biphasic_strain, model.biphasic_ratio, model.biphasic_width)
     kappa = model.volume_modulus_ratio * model.layer_modulus[model.prism_layer]
-    e_volume = tf.volume_energy(xa, model.prism_nodes, model.prism_tets, model.prism_rest_volume,
+    e_volume = tf.volume_energy(xa, model.prism_nodes, model.prism_rest_volume,
                                 kappa)
     return e_spring + e_volume
 

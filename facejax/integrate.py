@@ -4,10 +4,16 @@ Integrators are small immutable objects with ``step(model, state, controls) -> s
 configs pick them by name (:data:`INTEGRATORS`). ``simulate`` and ``equilibrium`` are the jitted
 user-facing entry points; nothing else here is jitted.
 
-Implicit solves are matrix-free Newton–Krylov: optimistix Newton with lineax conjugate gradients on
-Jacobi-scaled unknowns, whose Jacobian (the Hessian of an energy) is symmetric positive definite
-near a stable state. Gradients flow through the solves by the implicit function theorem
-(``lax.custom_root`` with a CG tangent solve), not through the iterations.
+Implicit solves are matrix-free Newton–Krylov: Newton iterations whose linear systems are solved
+by conjugate gradients on Jacobian–vector products, on Jacobi-scaled unknowns whose Jacobian (the
+Hessian of an energy) is symmetric positive definite near a stable state. Gradients flow through
+the solves by the implicit function theorem (a ``custom_jvp`` whose tangent is one CG solve with
+the Hessian at the solution, transposable for reverse mode), not through the iterations.
+
+Why not ``optx.root_find(..., optx.Newton(linear_solver=lx.CG))``: measured here with
+lineax 0.1.1, lineax's CG returns non-finite output after one step on the float32 face lattice
+(jax.scipy's CG solves the same operator), and its element-wise tolerance never converges on the
+sparse right-hand sides of reverse-mode adjoints. Optimistix drives the control-space solvers.
 """
 
 from __future__ import annotations
@@ -17,9 +23,7 @@ from functools import partial
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
 from facejax.errors import FacejaxError
 from facejax.face import (
@@ -32,8 +36,6 @@ from facejax.face import (
     total_force,
 )
 from facejax.tissue import forces as tf
-
-_SPD = frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag})
 
 
 class ExplicitEuler(eqx.Module):
@@ -64,20 +66,18 @@ class ImplicitEuler(eqx.Module):
     """
 
     dt: float
-    newton_steps: int = 8
-    tol: float = 1e-8  # m, on the scaled Newton update and residual
-    cg_rtol: float = 1e-4
-    cg_max_steps: int = 400
+    newton_steps: int = 4
+    tol: float = 1e-8  # m, on the Newton update
+    cg_rtol: float = 1e-3
+    cg_max_steps: int = 100
 
     def step(self, model: FaceModel, state: FaceState, controls: Controls) -> FaceState:
         dt = self.dt
         x_hat = state.x + dt * state.v
-        diag = model.node_mass * (1.0 / dt + model.mass_damping) / dt + (
-            1.0 + model.damping_time / dt
-        ) * _node_stiffness(model)
-        x = _minimise(
-            partial(_incremental_potential, dt=dt), x_hat, diag, (model, state, controls), self
-        )
+        # Hessian of the incremental potential ≈ (1/dt² + α/dt) M + (1 + τ/dt) K.
+        x = _minimise(partial(_incremental_potential, dt=dt), x_hat,
+                      (1.0 / dt + model.mass_damping) / dt, 1.0 + model.damping_time / dt,
+                      (model, state, controls), self)
         v = (x - state.x) / dt
         return enforce_skull(model, FaceState(x=x, v=v, t=state.t + dt), controls)
 
@@ -110,79 +110,102 @@ def _incremental_potential(x, args, dt):
 INTEGRATORS = {"explicit": ExplicitEuler, "implicit": ImplicitEuler}
 
 
-def _node_stiffness(model: FaceModel) -> jax.Array:
-    """(nfree,) per-coordinate share of the spring stiffness at each node (the Jacobi scale)."""
-    k = model.spring_k()
-    s = jax.ops.segment_sum(jnp.concatenate([k, k]), model.spring_ij.T.reshape(-1), model.nnode)
-    return jax.lax.stop_gradient(s[: model.nfree] / 3.0 + model.contact_k * 0.0)
-
-
-def _minimise(energy, x0, diag, args, opts) -> jax.Array:
-    """argmin energy(x, args) near x0 by Newton–CG on Jacobi-scaled unknowns.
+def _minimise(energy, x0, mass_weight, stiffness_weight, args, opts) -> jax.Array:
+    """argmin energy(x, args) near x0 by Newton–CG, block-Jacobi preconditioned.
 
     ``energy`` must read every traced value from ``args`` (it is differentiated implicitly).
-    Unknown y = s ⊙ (x − x0) with s = sqrt(diag / mean(diag)), so the Jacobian of the scaled
-    gradient, S⁻¹ H S⁻¹ / mean(diag), is symmetric, dimensionless and well scaled; y and the
-    residual are in metres, so one tolerance (``opts.tol``) bounds both.
+    The preconditioner is the inverse of each tissue column's block of
+    ``mass_weight · M + stiffness_weight · K_rest`` (``FaceModel.column_stiffness``).
     """
-    diag = jax.lax.stop_gradient(diag)
-    mean = jnp.mean(diag)
-    scale = jnp.sqrt(diag / mean)[:, None]
+    model = args[0]
+    nl, nv = model.nlayer, model.nvert
+    mass = jnp.repeat(model.node_mass.reshape(nl, nv).T, 3, axis=1)  # (nv, 3 nl)
+    blocks = stiffness_weight * model.column_stiffness + mass_weight * jax.vmap(jnp.diag)(mass)
+    # Below a few ulps of the coordinates a Newton update is rounding noise: stop there.
+    floor = 16 * jnp.finfo(x0.dtype).eps * jnp.max(jnp.abs(x0))
+    solver_data = jax.lax.stop_gradient((jnp.linalg.inv(blocks), jnp.maximum(opts.tol, floor)))
 
     def residual(y, full):
-        args, x0, scale, mean = full
-        return jax.grad(energy)(x0 + y / scale, args) / (scale * mean)
+        args, x0 = full
+        return jax.grad(energy)(x0 + y, args)
 
-    y = _implicit_root(residual, (args, x0, scale, mean), jnp.zeros_like(x0), opts)
-    return x0 + y / scale
+    y = _implicit_root(residual, (args, x0), jnp.zeros_like(x0), solver_data, opts)
+    return x0 + y
 
 
-def _implicit_root(residual, args, y0, opts):
+def _block_precondition(block_inverse, r):
+    """Apply per-column inverse blocks (nv, 3L, 3L) to a residual (L·nv, 3) in node order."""
+    nv, nb, _ = block_inverse.shape
+    nl = nb // 3
+    rc = r.reshape(nl, nv, 3).transpose(1, 0, 2).reshape(nv, nb)
+    z = jnp.einsum("vij,vj->vi", block_inverse, rc)
+    return z.reshape(nv, nl, 3).transpose(1, 0, 2).reshape(-1, 3)
+
+
+def _cg(matvec, b, block_inverse, rtol, maxiter):
+    # Norm-relative tolerance: right-hand sides here (residuals, tangents, cotangents) have any
+    # scale and may be sparse.
+    return jax.scipy.sparse.linalg.cg(matvec, b, tol=rtol, atol=0.0, maxiter=maxiter,
+                                      M=partial(_block_precondition, block_inverse))[0]
+
+
+def _implicit_root(residual, args, y0, solver_data, opts):
     """Root of ``residual(y, args)`` by Newton–CG, differentiable by the implicit function theorem.
 
-    The tangent (and, by transposition, the adjoint) of the solution solves one linear system
-    with the symmetric Jacobian at the root, ``J dy = −∂r/∂args · dargs``, by conjugate
-    gradients, instead of differentiating through the Newton iterations.
+    ``solver_data = (block_inverse, tol)`` carries the preconditioner and the stopping size of
+    a Newton update (m); it is not differentiated. The tangent (and, by transposition, the
+    adjoint) of the root solves one linear system with the symmetric Jacobian at the root,
+    ``J dy = −∂r/∂args · dargs``, by preconditioned CG, instead of differentiating through the
+    Newton iterations.
     """
-    cg = lx.CG(rtol=opts.cg_rtol, atol=opts.tol, max_steps=opts.cg_max_steps)
-    newton = optx.Newton(rtol=opts.tol, atol=opts.tol, linear_solver=cg)
 
     @jax.custom_jvp
-    def root(args, y0):
-        sol = optx.root_find(
-            residual, newton, y0, args, max_steps=opts.newton_steps, throw=False, tags=_SPD
-        )
-        return sol.value
+    def root(args, y0, solver_data):
+        block_inverse, tol = solver_data
+
+        def cond(carry):
+            _, step, size = carry
+            return (step < opts.newton_steps) & (size > tol)
+
+        def body(carry):
+            y, step, _ = carry
+            r, jvp = jax.linearize(lambda z: residual(z, args), y)
+            dy = _cg(jvp, r, block_inverse, opts.cg_rtol, opts.cg_max_steps)
+            return y - dy, step + 1, jnp.max(jnp.abs(dy))
+
+        init = (y0, jnp.zeros((), jnp.int32), jnp.full((), jnp.inf, y0.dtype))
+        y, _, _ = jax.lax.while_loop(cond, body, init)
+        return y
 
     @root.defjvp
     def root_jvp(primals, tangents):
-        (args, y0), (dargs, _) = primals, tangents  # the root does not depend on the guess
-        y = root(args, y0)
+        args, y0, solver_data = primals
+        dargs = tangents[0]  # the root depends on neither the guess nor the solver data
+        y = root(args, y0, solver_data)
         _, rhs = jax.jvp(lambda a: residual(y, a), (args,), (dargs,))
 
         def matvec(t):
             return jax.jvp(lambda z: residual(z, args), (y,), (t,))[1]
 
-        def cg_solve(mv, b):
-            # Tangents and cotangents have any scale and may be sparse: a norm-relative tolerance
-            # (lineax's CG tolerance is element-wise, unusable for a sparse right-hand side).
-            return jax.scipy.sparse.linalg.cg(
-                mv, b, tol=opts.cg_rtol, maxiter=4 * opts.cg_max_steps
-            )[0]
+        def solve(mv, b):
+            return _cg(mv, b, solver_data[0], opts.cg_rtol, 4 * opts.cg_max_steps)
 
-        dy = jax.lax.custom_linear_solve(matvec, -rhs, cg_solve, symmetric=True)
+        dy = jax.lax.custom_linear_solve(matvec, -rhs, solve, symmetric=True)
         return y, dy
 
-    return root(args, jax.lax.stop_gradient(y0))
+    return root(args, jax.lax.stop_gradient(y0), solver_data)
 
 
 class EquilibriumSolver(eqx.Module):
     """Options of the quasi-static solve (Newton–CG, see :func:`equilibrium`)."""
 
-    newton_steps: int = 30
+    newton_steps: int = 20
     tol: float = 1e-9  # m
     cg_rtol: float = 1e-5
-    cg_max_steps: int = 2000
+    cg_max_steps: int = 500
+
+
+DEFAULT_EQUILIBRIUM = EquilibriumSolver()
 
 
 @eqx.filter_jit
@@ -190,7 +213,7 @@ def equilibrium(
     model: FaceModel,
     controls: Controls,
     x0: jax.Array | None = None,
-    solver: EquilibriumSolver = EquilibriumSolver(),
+    solver: EquilibriumSolver = DEFAULT_EQUILIBRIUM,
 ) -> FaceState:
     """The quasi-static rest state for ``controls``: positions where −∇Π = 0 (zero velocity).
 
@@ -203,7 +226,7 @@ def equilibrium(
         model, controls = args
         return potential_energy(model, x, controls)
 
-    x = _minimise(energy, x0, _node_stiffness(model), (model, controls), solver)
+    x = _minimise(energy, x0, 0.0, 1.0, (model, controls), solver)
     state = FaceState(x=x, v=jnp.zeros_like(x), t=jnp.zeros((), x.dtype))
     return enforce_skull(model, state, controls)
 

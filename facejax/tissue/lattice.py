@@ -27,6 +27,8 @@ NLAYER = 3  # free node surfaces (epidermis, dermis/fat, fascia); the bone surfa
 LAYER_NAMES = ("dermis", "fat", "muscle")
 
 # Prism-local node order: top triangle (0, 1, 2), bottom triangle (3, 4, 5) below it.
+_MAX_THINNING = 40
+
 _PRISM_SPRINGS = np.array(
     [(0, 1), (1, 2), (2, 0), (3, 4), (4, 5), (5, 3),  # in-surface edges, top then bottom
      (0, 3), (1, 4), (2, 5),  # vertical edges
@@ -40,14 +42,17 @@ PRISM_TETS = np.array([(0, 1, 2, 3), (1, 2, 3, 4), (2, 3, 4, 5)])
 class TissueParams:
     """Physical parameters of the skin tissue (SI units). Defaults are documented estimates.
 
-    Moduli: SCIENCE.md §1 gives 1e4–1e6 Pa for skin and subcutis at small strain; the dermis is the
-    stiff end, subcutaneous fat the soft end, the muscle/SMAS layer between (Pailler-Mattei 2008,
-    Samani 2003 report ranges of this order).
+    Moduli: SCIENCE.md §1 gives 1e4–1e6 Pa for skin and subcutis at small strain. In vivo
+    indentation puts the dermis near 35 kPa (Pailler-Mattei, Bec & Zahouani, Med. Eng. Phys.
+    2008); the subcutaneous fat is the soft end of the range and the muscle/SMAS layer between.
+    Volume preservation adds a bulk-like term κ = ratio · E on top of the ν = 1/4 spring network
+    (effective ν ≈ 0.4): stiffer ratios approach incompressibility but make the implicit solves
+    ill-conditioned (CG iterations grow ~3× from ratio 1 to 5, measured on the generic face).
     """
 
     layer_fractions: tuple[float, float] = (0.25, 0.65)  # depth of node surfaces 1, 2 / thickness
-    layer_modulus: tuple[float, float, float] = (1.0e5, 1.0e4, 3.0e4)  # Pa: dermis, fat, muscle
-    volume_modulus_ratio: float = 5.0  # volume-preservation modulus / layer modulus
+    layer_modulus: tuple[float, float, float] = (3.5e4, 1.0e4, 2.0e4)  # Pa: dermis, fat, muscle
+    volume_modulus_ratio: float = 1.0  # volume-preservation modulus / layer modulus
     biphasic_strain: float = 0.2  # strain where skin stiffens (SCIENCE §1: 15–30 %)
     biphasic_ratio: float = 5.0  # stiffness past the threshold / small-strain stiffness
     biphasic_width: float = 0.02  # strain width of the smooth transition
@@ -81,6 +86,8 @@ class Lattice:
       node_vertex: (nfree,) surface vertex of each free node's column.
       node_depth: (nfree,) rest distance of each free node above the bone, m.
       bone_normal: (nvert, 3) outward unit normals of the bone surface.
+      thickness: (nvert,) tissue thickness used, m (the face's, thinned where it had to be).
+      thinned: how many vertices had their tissue thinned to keep prisms upright.
       fit_error: relative Frobenius error of the spring-stiffness fit, mean over prisms.
     """
 
@@ -97,6 +104,8 @@ class Lattice:
     node_vertex: np.ndarray
     node_depth: np.ndarray
     bone_normal: np.ndarray
+    thickness: np.ndarray
+    thinned: int
     fit_error: float
 
     @property
@@ -119,6 +128,54 @@ def prism_volumes(x: np.ndarray, prism_nodes: np.ndarray) -> np.ndarray:
     e = t[..., 1:, :] - t[..., :1, :]
     # The bottom node lies inward of a CCW top triangle, so each tet's determinant is negative.
     return -np.linalg.det(e).sum(axis=1) / 6.0
+
+
+def smoothed_normals(face: FaceMesh, iterations: int = 2) -> np.ndarray:
+    """(nvert, 3) vertex normals averaged over one-ring neighbours ``iterations`` times.
+
+    Extruding along smoothed normals keeps tissue columns from crossing at creases.
+    """
+    n = face.vertex_normals()
+    f = face.faces
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    for _ in range(iterations):
+        acc = n.copy()
+        np.add.at(acc, rows, n[cols])
+        n = acc / np.linalg.norm(acc, axis=1, keepdims=True)
+    return n
+
+
+def vertex_coloring(faces: np.ndarray, nvert: int) -> np.ndarray:
+    """(nvert,) greedy colours such that no two vertices sharing a triangle have the same one.
+
+    Springs and prisms only couple the tissue columns of such vertices, so one Hessian–vector
+    product per colour and coordinate recovers every column's diagonal block exactly.
+    """
+    neighbours = [set() for _ in range(nvert)]
+    for a, b, c in faces:
+        neighbours[a].update((b, c))
+        neighbours[b].update((a, c))
+        neighbours[c].update((a, b))
+    color = np.full(nvert, -1, np.int64)
+    for v in np.argsort([-len(n) for n in neighbours], kind="stable"):
+        used = {color[u] for u in neighbours[v]}
+        color[v] = next(c for c in range(len(used) + 1) if c not in used)
+    return color
+
+
+def _nominal_volume(x, prism_nodes):
+    """(nprism,) top-triangle area times mean column height: the volume of an upright prism."""
+    p = x[prism_nodes]
+    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    height = np.linalg.norm(p[:, 3:] - p[:, :3], axis=2).mean(axis=1)
+    return area * height
+
+
+def _layered_nodes(vertices, normal, thickness, depth_frac):
+    """(4 * nvert, 3) node positions: each node surface at its depth fraction of the tissue."""
+    return (vertices[None] - depth_frac[:, None, None] * thickness[None, :, None]
+            * normal[None]).reshape(-1, 3)
 
 
 def _isotropic_voigt(modulus: float = 1.0, poisson: float = 0.25) -> np.ndarray:
@@ -160,8 +217,8 @@ def _fit_prism_springs(p: np.ndarray, volume: np.ndarray) -> tuple[np.ndarray, f
 def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Lattice:
     """Build the multilayer lattice under ``face`` (host side, numpy).
 
-    Raises FacejaxError when the geometry cannot carry a lattice (inverted prisms, which mean the
-    tissue is thicker than the surface's curvature allows, or non-positive thickness).
+    Raises FacejaxError when the geometry cannot carry a lattice (prisms that stay inverted after
+    thinning the tissue, or non-positive thickness).
     """
     nv = face.nvert
     if not np.all(face.thickness > 0):
@@ -169,22 +226,29 @@ def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Latt
     f1, f2 = params.layer_fractions
     if not 0.0 < f1 < f2 < 1.0:
         raise FacejaxError(f"tissue.layer_fractions: expected 0 < f1 < f2 < 1, got {(f1, f2)}")
-    normal = face.vertex_normals()
-    depth_frac = np.array([0.0, f1, f2, 1.0])
-    rest = (face.vertices[None] - depth_frac[:, None, None] * face.thickness[None, :, None]
-            * normal[None]).reshape(-1, 3)
-
     tri = face.faces.astype(np.int64)
     gaps = np.arange(NLAYER)
     top = (gaps[:, None, None] * nv + tri[None]).reshape(-1, 3)
     prism_nodes = np.concatenate([top, top + nv], axis=1)
     prism_layer = np.repeat(gaps, tri.shape[0])
-    volume = prism_volumes(rest, prism_nodes)
-    if np.any(volume <= 0):
-        bad = int(np.argmin(volume)) % tri.shape[0]
+    depth_frac = np.array([0.0, f1, f2, 1.0])
+    normal = smoothed_normals(face)
+    thickness = face.thickness.astype(np.float64).copy()
+    # Where the surface curves more tightly than the tissue is thick (the nasal dorsum, the alae),
+    # straight inward extrusion would invert prisms: thin the tissue there until none is inverted.
+    for _ in range(_MAX_THINNING):
+        rest = _layered_nodes(face.vertices, normal, thickness, depth_frac)
+        volume = prism_volumes(rest, prism_nodes)
+        bad = volume <= 0.05 * _nominal_volume(rest, prism_nodes)
+        if not bad.any():
+            break
+        thickness[np.unique(tri[np.nonzero(bad)[0] % tri.shape[0]])] *= 0.85
+    else:
+        worst = int(np.argmin(volume)) % tri.shape[0]
         raise FacejaxError(
-            f"face '{face.name}': tissue prism under triangle {bad} is inverted; the soft-tissue "
-            "thickness exceeds the local radius of curvature (smooth the mesh or thin the tissue)")
+            f"face '{face.name}': the tissue prism under triangle {worst} stays inverted even "
+            "with thinned tissue; the mesh folds there (check for self-intersection or spikes)")
+    thinned = int(np.sum(thickness < face.thickness - 1e-12))
 
     k_local, fit_error = _fit_prism_springs(rest[prism_nodes], volume)
 
@@ -217,11 +281,12 @@ def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Latt
     np.add.at(node_mass, prism_nodes.reshape(-1),
               np.repeat(params.density * volume / 6.0, 6))
     node_vertex = np.tile(np.arange(nv), NLAYER)
-    node_depth = ((1.0 - depth_frac[:NLAYER, None]) * face.thickness[None]).reshape(-1)
+    node_depth = ((1.0 - depth_frac[:NLAYER, None]) * thickness[None]).reshape(-1)
     return Lattice(
         nvert=nv, rest=rest, spring_ij=unique.astype(np.int32), spring_rest=spring_rest,
         spring_k_unit=k_unit, spring_inplane=inplane, prism_nodes=prism_nodes.astype(np.int32),
         prism_layer=prism_layer.astype(np.int32), prism_volume=volume,
         node_mass=node_mass[:bone0], node_vertex=node_vertex.astype(np.int32),
-        node_depth=node_depth, bone_normal=normal, fit_error=fit_error,
+        node_depth=node_depth, bone_normal=normal, thickness=thickness, thinned=thinned,
+        fit_error=fit_error,
     )
