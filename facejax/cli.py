@@ -20,8 +20,8 @@ COMMAND_MODULES = (
 
 
 def _configure_jax() -> None:
-    # XLA:CPU in jax 0.10 can stall on deep kinematic chains with its fusion emitters and deadlock
-    # vmapped programs with the concurrency-optimised scheduler (measured, see README "Known issues").
+    # XLA:CPU in jax 0.10 can stall on deep kinematic chains with its fusion emitters and
+    # deadlock vmapped programs with the concurrency-optimised scheduler (README, Known issues).
     flags = os.environ.get("XLA_FLAGS", "")
     for flag in ("--xla_cpu_use_fusion_emitters=false",
                  "--xla_cpu_enable_concurrency_optimized_scheduler=false"):
@@ -69,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"facejax {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into `head` and closed early: not an error
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (silence the flush at exit)
+        return 0
 
 
 if __name__ == "__main__":
