@@ -20,14 +20,9 @@ COMMAND_MODULES = (
 
 
 def _configure_jax() -> None:
-    # XLA:CPU in jax 0.10 can stall on deep kinematic chains with its fusion emitters and
-    # deadlock vmapped programs with the concurrency-optimised scheduler (README, Known issues).
-    flags = os.environ.get("XLA_FLAGS", "")
-    for flag in ("--xla_cpu_use_fusion_emitters=false",
-                 "--xla_cpu_enable_concurrency_optimized_scheduler=false"):
-        if flag.split("=")[0] not in flags:
-            flags += " " + flag
-    os.environ["XLA_FLAGS"] = flags.strip()
+    from facejax.xla_flags import set_xla_cpu_flags
+
+    set_xla_cpu_flags()
     import warnings
 
     warnings.filterwarnings("ignore", message=".*JAXopt.*")

@@ -2,13 +2,9 @@
 
 import os
 
-# Set before jax is imported anywhere: see facejax/cli.py for why these XLA:CPU flags matter.
-_flags = os.environ.get("XLA_FLAGS", "")
-for _flag in ("--xla_cpu_use_fusion_emitters=false",
-              "--xla_cpu_enable_concurrency_optimized_scheduler=false"):
-    if _flag.split("=")[0] not in _flags:
-        _flags += " " + _flag
-os.environ["XLA_FLAGS"] = _flags.strip()
+from facejax.xla_flags import set_xla_cpu_flags
+
+set_xla_cpu_flags()  # before jax is imported anywhere (see facejax/xla_flags.py)
 
 import warnings  # noqa: E402
 

@@ -16,12 +16,9 @@ import json
 import os
 import time
 
-flags = os.environ.get("XLA_FLAGS", "")
-for f in ("--xla_cpu_use_fusion_emitters=false",
-          "--xla_cpu_enable_concurrency_optimized_scheduler=false"):
-    if f.split("=")[0] not in flags:
-        flags += " " + f
-os.environ["XLA_FLAGS"] = flags.strip()
+from facejax.xla_flags import set_xla_cpu_flags
+
+set_xla_cpu_flags()
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402

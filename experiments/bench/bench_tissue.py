@@ -44,13 +44,9 @@ import statistics
 import sys
 import time
 
-# The XLA:CPU flags every facejax entry point sets (see facejax/cli.py), before jax is imported.
-_flags = os.environ.get("XLA_FLAGS", "")
-for _flag in ("--xla_cpu_use_fusion_emitters=false",
-              "--xla_cpu_enable_concurrency_optimized_scheduler=false"):
-    if _flag.split("=")[0] not in _flags:
-        _flags += " " + _flag
-os.environ["XLA_FLAGS"] = _flags.strip()
+from facejax.xla_flags import set_xla_cpu_flags
+
+set_xla_cpu_flags()  # before jax is imported
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
