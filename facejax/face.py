@@ -17,7 +17,6 @@ import numpy as np
 from facejax.mesh.facemesh import FaceMesh
 from facejax.tissue import forces as tf
 from facejax.tissue.lattice import (
-    NLAYER,
     Lattice,
     TissueParams,
     build_lattice,
@@ -254,7 +253,3 @@ def skin_positions(model: FaceModel, x: jax.Array) -> jax.Array:
     """(nvert, 3) the epidermal surface (node surface 0) from free-node positions."""
     return x[: model.nvert]
 
-
-def layer_positions(model: FaceModel, x: jax.Array) -> jax.Array:
-    """(NLAYER, nvert, 3) free nodes by node surface."""
-    return x.reshape(NLAYER, model.nvert, 3)

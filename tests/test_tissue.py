@@ -54,16 +54,13 @@ def test_lattice_counts_and_mass(patch_face):
     nv, nt = patch_face.nvert, patch_face.nface
     assert lat.nfree == 3 * nv and lat.nprism == 3 * nt
     assert np.all(lat.prism_volume > 0)
-    # Mass: density times the tissue volume between skin and bone.
-    np.testing.assert_allclose(lat.node_mass.sum() + 0.0, 1100.0 * lat.prism_volume.sum()
-                               - _bone_mass(lat), rtol=1e-12)
+    # Mass: density times the tissue volume, less the half of each muscle-layer prism that is
+    # lumped onto its three bone nodes.
+    lumped_on_bone = 0.5 * lat.prism_volume[lat.prism_layer == 2].sum()
+    np.testing.assert_allclose(lat.node_mass.sum(),
+                               1100.0 * (lat.prism_volume.sum() - lumped_on_bone), rtol=1e-12)
     assert np.all(lat.spring_rest > 0) and np.all(lat.spring_k_unit >= 0)
     assert lat.fit_error < 0.5
-
-
-def _bone_mass(lat):
-    bottom = lat.prism_nodes[lat.prism_layer == 2][:, 3:]
-    return 1100.0 * lat.prism_volume[lat.prism_layer == 2].sum() * 0.5 + 0 * bottom.sum()
 
 
 def test_forces_are_minus_energy_gradient(model):
