@@ -11,8 +11,8 @@ import importlib
 import os
 import sys
 
-# Command modules, each exposing register(subparsers). Imported lazily so `facejax --help`
-# stays fast and a broken optional module cannot take the whole CLI down.
+# Command modules, each exposing register(subparsers); imported when the parser is built, so
+# importing facejax.cli stays cheap.
 COMMAND_MODULES = (
     "facejax.commands.face",
     "facejax.neck.cli",
@@ -40,13 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name == name:
-                continue
-            raise
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 

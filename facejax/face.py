@@ -146,14 +146,16 @@ def column_hessian_blocks(model: FaceModel, color: np.ndarray) -> jax.Array:
     The implicit solvers use these blocks as a block-Jacobi preconditioner: the stiff
     through-thickness couplings of thin layers live inside a column.
     """
+    return _column_blocks(model, jnp.asarray(color), int(color.max()) + 1)
+
+
+@eqx.filter_jit
+def _column_blocks(model: FaceModel, color: jax.Array, ncolor: int) -> jax.Array:
     nl, nv = model.nlayer, model.nvert
     nb = 3 * nl
     controls = Controls.zeros(model)
     grad = jax.grad(potential_energy, argnums=1)
-    color = jnp.asarray(color)
-    ncolor = int(color.max()) + 1
 
-    @jax.jit
     def probe(cd):
         c, d = cd // nb, cd % nb
         mask = (color == c).astype(model.rest.dtype)

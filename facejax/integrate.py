@@ -2,18 +2,20 @@
 
 Integrators are small immutable objects with ``step(model, state, controls) -> state`` so that
 configs pick them by name (:data:`INTEGRATORS`). ``simulate`` and ``equilibrium`` are the jitted
-user-facing entry points; nothing else here is jitted.
+user-facing entry points (and ``stable_time_step``'s power iteration, on the host side).
 
-Implicit solves are matrix-free Newton–Krylov: Newton iterations whose linear systems are solved
-by conjugate gradients on Jacobian–vector products, on Jacobi-scaled unknowns whose Jacobian (the
-Hessian of an energy) is symmetric positive definite near a stable state. Gradients flow through
-the solves by the implicit function theorem (a ``custom_jvp`` whose tangent is one CG solve with
-the Hessian at the solution, transposable for reverse mode), not through the iterations.
+Implicit solves are matrix-free Newton–Krylov: Newton iterations whose linear systems (with the
+Hessian of an energy, symmetric positive definite near a stable state) are solved by conjugate
+gradients on Hessian–vector products, preconditioned by each tissue column's rest Hessian block.
+Gradients flow through the solves by the implicit function theorem (a ``custom_jvp`` whose
+tangent is one CG solve with the Hessian at the solution, transposable for reverse mode), not
+through the iterations.
 
 Why not ``optx.root_find(..., optx.Newton(linear_solver=lx.CG))``: measured here with
 lineax 0.1.1, lineax's CG returns non-finite output after one step on the float32 face lattice
 (jax.scipy's CG solves the same operator), and its element-wise tolerance never converges on the
-sparse right-hand sides of reverse-mode adjoints. Optimistix drives the control-space solvers.
+sparse right-hand sides of reverse-mode adjoints. Optimistix is meant for the few-dozen-control
+solvers of the inverse problem, as ARCHITECTURE.md plans.
 """
 
 from __future__ import annotations
@@ -305,29 +307,29 @@ def stable_time_step(model: FaceModel, iterations: int = 60) -> float:
     stiffest mode, where the K term dominates). A 0.9 safety factor is applied.
     Springs stretched past the biphasic threshold are stiffer, so keep margin for large strains.
     """
-    controls = Controls.zeros(model)
-    x0 = model.rest
-    minv = 1.0 / model.node_mass[:, None]
-
-    @jax.jit
-    def power(v):
-        def hvp(p):
-            return jax.jvp(
-                lambda x: jax.grad(potential_energy, 1)(model, x, controls), (x0,), (p,)
-            )[1]
-
-        def body(v, _):
-            w = minv * hvp(v)
-            return w / jnp.linalg.norm(w), None
-
-        v, _ = jax.lax.scan(body, v, None, length=iterations)
-        return jnp.sum(v * minv * hvp(v)) / jnp.sum(v * v)
-
-    v0 = jax.random.normal(jax.random.PRNGKey(0), x0.shape, x0.dtype)
-    lam = float(power(v0))
+    lam = float(_largest_eigenvalue(model, iterations))
     omega = np.sqrt(max(lam, 1e-30))
     zeta = float(model.mass_damping) / (2 * omega) + omega * float(model.damping_time) / 2.0
     return 0.9 * 2.0 / omega * (np.sqrt(1.0 + zeta**2) - zeta)
+
+
+@eqx.filter_jit
+def _largest_eigenvalue(model: FaceModel, iterations: int) -> jax.Array:
+    """λ_max(M⁻¹ H) at the rest state by power iteration on Hessian–vector products."""
+    controls = Controls.zeros(model)
+    minv = 1.0 / model.node_mass[:, None]
+    grad = jax.grad(potential_energy, 1)
+
+    def hvp(p):
+        return jax.jvp(lambda x: grad(model, x, controls), (model.rest,), (p,))[1]
+
+    def body(v, _):
+        w = minv * hvp(v)
+        return w / jnp.linalg.norm(w), None
+
+    v0 = jax.random.normal(jax.random.PRNGKey(0), model.rest.shape, model.rest.dtype)
+    v, _ = jax.lax.scan(body, v0, None, length=iterations)
+    return jnp.sum(v * minv * hvp(v)) / jnp.sum(v * v)
 
 
 def check_time_step(model: FaceModel, integrator) -> None:

@@ -123,7 +123,11 @@ def write_maps(face: FaceMesh, out_dir, *, dpi: int = 130) -> Path:
     axs[0, 0].set_title(f"tissue thickness {lo:.1f}-{hi:.1f} mm")
     axs[0, 1].set_title("mandible weight 0-1")
     axs[0, 2].set_title("Langer's lines")
-    path = out_dir / f"{face.name}_maps.png"
+    return _save(fig, out_dir / f"{face.name}_maps.png", dpi)
+
+
+def _save(fig, path: Path, dpi: int) -> Path:
+    """Write ``fig`` to ``path`` atomically and close it."""
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, bbox_inches="tight", facecolor="white")
     plt.close(fig)
@@ -145,20 +149,12 @@ def write_previews(face: FaceMesh, out_dir, *, landmarks: bool = True, dpi: int 
     for name, yaw in VIEWS.items():
         fig, ax = plt.subplots(figsize=(5, 5))
         render_view(face, ax, yaw, edges=edges)
-        path = out_dir / f"{face.name}_{name}.png"
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=dpi, bbox_inches="tight", facecolor="white")
-        plt.close(fig)
-        paths.append(path)
+        paths.append(_save(fig, out_dir / f"{face.name}_{name}.png", dpi))
     if landmarks:
         fig, axs = plt.subplots(1, 2, figsize=(10, 5))
         render_view(face, axs[0], 0.0, textured=False, landmarks=True, edges=True)
         render_view(face, axs[1], 90.0, textured=False, landmarks=True, edges=True)
-        path = out_dir / f"{face.name}_landmarks.png"
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=dpi, bbox_inches="tight", facecolor="white")
-        plt.close(fig)
-        paths.append(path)
+        paths.append(_save(fig, out_dir / f"{face.name}_landmarks.png", dpi))
     if maps:
         paths.append(write_maps(face, out_dir))
     return paths

@@ -78,7 +78,6 @@ class Lattice:
       spring_ij: (nspring, 2) node index pairs.
       spring_rest: (nspring,) rest lengths, m.
       spring_k_unit: (nspring, NLAYER) stiffness per unit modulus of each layer, m (N/m per Pa).
-      spring_inplane: (nspring,) bool, spring lies within a node surface.
       prism_nodes: (nprism, 6) node indices (top triangle, bottom triangle).
       prism_layer: (nprism,) which gap (0 dermis, 1 fat, 2 muscle) each prism fills.
       prism_volume: (nprism,) rest volumes, m³.
@@ -96,7 +95,6 @@ class Lattice:
     spring_ij: np.ndarray
     spring_rest: np.ndarray
     spring_k_unit: np.ndarray
-    spring_inplane: np.ndarray
     prism_nodes: np.ndarray
     prism_layer: np.ndarray
     prism_volume: np.ndarray
@@ -284,7 +282,7 @@ def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Latt
     node_depth = ((1.0 - depth_frac[:NLAYER, None]) * thickness[None]).reshape(-1)
     return Lattice(
         nvert=nv, rest=rest, spring_ij=unique.astype(np.int32), spring_rest=spring_rest,
-        spring_k_unit=k_unit, spring_inplane=inplane, prism_nodes=prism_nodes.astype(np.int32),
+        spring_k_unit=k_unit, prism_nodes=prism_nodes.astype(np.int32),
         prism_layer=prism_layer.astype(np.int32), prism_volume=volume,
         node_mass=node_mass[:bone0], node_vertex=node_vertex.astype(np.int32),
         node_depth=node_depth, bone_normal=normal, thickness=thickness, thinned=thinned,
