@@ -120,12 +120,13 @@ def _incremental_potential(x, args, dt):
 INTEGRATORS = {"explicit": ExplicitEuler, "implicit": ImplicitEuler}
 
 
-def _minimise(energy, x0, mass_weight, stiffness_weight, args, opts) -> jax.Array:
+def _minimise(energy, x0, mass_weight, stiffness_weight, args, opts, coarse=None) -> jax.Array:
     """argmin energy(x, args) near x0 by Newton–CG, block-Jacobi preconditioned.
 
     ``energy`` must read every traced value from ``args`` (it is differentiated implicitly).
     The preconditioner is the inverse of each tissue column's block of
-    ``mass_weight · M + stiffness_weight · K_rest`` (``FaceModel.column_stiffness``).
+    ``mass_weight · M + stiffness_weight · K_rest`` (``FaceModel.column_stiffness``), plus the
+    coarse correction of ``coarse = (Φ (nfree, 3, r), (ΦᵀHΦ)⁻¹ (r, r))`` when given.
     """
     model = args[0]
     nl, nv = model.nlayer, model.nvert
@@ -133,7 +134,8 @@ def _minimise(energy, x0, mass_weight, stiffness_weight, args, opts) -> jax.Arra
     blocks = stiffness_weight * model.column_stiffness + mass_weight * jax.vmap(jnp.diag)(mass)
     # Below a few ulps of the coordinates a Newton update is rounding noise: stop there.
     floor = 16 * jnp.finfo(x0.dtype).eps * jnp.max(jnp.abs(x0))
-    solver_data = jax.lax.stop_gradient((jnp.linalg.inv(blocks), jnp.maximum(opts.tol, floor)))
+    solver_data = jax.lax.stop_gradient(((jnp.linalg.inv(blocks), coarse),
+                                         jnp.maximum(opts.tol, floor)))
 
     def merit(y, full):
         args, x0 = full
@@ -153,17 +155,28 @@ def _block_precondition(block_inverse, r):
     return z.reshape(nv, nl, 3).transpose(1, 0, 2).reshape(-1, 3)
 
 
-def _cg(matvec, b, block_inverse, rtol, maxiter):
+def _two_level_precondition(precond, r):
+    """Block Jacobi plus, when ``precond`` has a coarse space ``(Φ, (ΦᵀKΦ)⁻¹)``, the additive
+    coarse correction ``Φ (ΦᵀKΦ)⁻¹ Φᵀ r`` (a two-level additive Schwarz preconditioner)."""
+    block_inverse, coarse = precond
+    z = _block_precondition(block_inverse, r)
+    if coarse is not None:
+        phi, kinv = coarse
+        z = z + phi @ (kinv @ jnp.einsum("nkr,nk->r", phi, r))
+    return z
+
+
+def _cg(matvec, b, precond, rtol, maxiter):
     # Norm-relative tolerance: right-hand sides here (residuals, tangents, cotangents) have any
     # scale and may be sparse.
     return jax.scipy.sparse.linalg.cg(matvec, b, tol=rtol, atol=0.0, maxiter=maxiter,
-                                      M=partial(_block_precondition, block_inverse))[0]
+                                      M=partial(_two_level_precondition, precond))[0]
 
 
 def _implicit_root(residual, args, y0, solver_data, opts, merit=None):
     """Root of ``residual(y, args)`` by Newton–CG, differentiable by the implicit function theorem.
 
-    ``solver_data = (block_inverse, tol)`` carries the preconditioner and the stopping size of
+    ``solver_data = (precond, tol)`` carries the preconditioner and the stopping size of
     a Newton update (m); it is not differentiated. The tangent (and, by transposition, the
     adjoint) of the root solves one linear system with the symmetric Jacobian at the root,
     ``J dy = −∂r/∂args · dargs``, by preconditioned CG, instead of differentiating through the
@@ -176,7 +189,7 @@ def _implicit_root(residual, args, y0, solver_data, opts, merit=None):
 
     @jax.custom_jvp
     def root(args, y0, solver_data):
-        block_inverse, tol = solver_data
+        precond, tol = solver_data
 
         def cond(carry):
             _, step, size = carry
@@ -185,9 +198,9 @@ def _implicit_root(residual, args, y0, solver_data, opts, merit=None):
         def body(carry):
             y, step, _ = carry
             r, jvp = jax.linearize(lambda z: residual(z, args), y)
-            dy = _cg(jvp, r, block_inverse, opts.cg_rtol, opts.cg_max_steps)
+            dy = _cg(jvp, r, precond, opts.cg_rtol, opts.cg_max_steps)
             if merit is not None:
-                dy = _backtrack(lambda z: merit(z, args), y, dy)
+                dy = backtrack(lambda z: merit(z, args), y, dy)
             return y - dy, step + 1, jnp.max(jnp.abs(dy))
 
         init = (y0, jnp.zeros((), jnp.int32), jnp.full((), jnp.inf, y0.dtype))
@@ -216,7 +229,7 @@ def _implicit_root(residual, args, y0, solver_data, opts, merit=None):
 _MAX_HALVINGS = 8
 
 
-def _backtrack(merit, y, dy):
+def backtrack(merit, y, dy):
     """``dy`` halved until ``merit(y − dy)`` is no higher than ``merit(y)`` (to rounding)."""
     e0 = merit(y)
     slack = 64 * jnp.finfo(y.dtype).eps * jnp.abs(e0)
@@ -251,6 +264,7 @@ def equilibrium(
     controls: Controls,
     x0: jax.Array | None = None,
     solver: EquilibriumSolver = DEFAULT_EQUILIBRIUM,
+    coarse: tuple[jax.Array, jax.Array] | None = None,
 ) -> FaceState:
     """The quasi-static rest state for ``controls``: positions where −∇Π = 0 (zero velocity).
 
@@ -259,6 +273,11 @@ def equilibrium(
     and lids (:func:`facejax.face.kinematic_guess`). Newton–CG stops after
     ``solver.newton_steps`` iterations even if not converged: start near the solution (a
     previous frame, or ``kinematic_guess``) for large control changes.
+
+    ``coarse = (Φ (nfree, 3, r), (ΦᵀKΦ)⁻¹ (r, r))``, a few dozen displacement modes and the
+    inverse of the stiffness restricted to them (:func:`facejax.reduced.coarse_space`), adds a
+    coarse correction to the CG preconditioner: the long-wavelength modes that block Jacobi
+    leaves to CG converge at once, so solves and tangents need far fewer iterations.
     """
     x0 = kinematic_guess(model, controls) if x0 is None else x0
 
@@ -266,7 +285,7 @@ def equilibrium(
         model, controls = args
         return potential_energy(model, x, controls)
 
-    x = _minimise(energy, x0, 0.0, 1.0, (model, controls), solver)
+    x = _minimise(energy, x0, 0.0, 1.0, (model, controls), solver, coarse)
     state = FaceState(x=x, v=jnp.zeros_like(x), t=jnp.zeros((), x.dtype),
                       a=jnp.clip(controls.activation, 0.0, 1.0), pose=jnp.zeros(3, x.dtype))
     return enforce_skull(model, state, controls)

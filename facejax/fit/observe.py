@@ -1,0 +1,89 @@
+"""The observation model: controls and head pose → 2D features, differentiable end to end.
+
+    uv = project(camera ∘ head pose, skin vertices of the face at static equilibrium(controls))
+
+The equilibrium is the reduced one (:mod:`facejax.reduced`), so one observation costs a few
+dense Newton steps in ~80 unknowns and its Jacobian with respect to the ~40 controls one small
+solve per control. Every function here is traceable (call it inside a jit or vmap).
+
+Fitted controls are :data:`FIT_CONTROLS`: the 35 muscles, ``jaw_open`` and both eyelids. Gaze
+moves only the rendered eyes, so 2D skin features cannot see it (it is reported as 0).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from facejax.controls import CONTROL_NAMES, control_bounds, face_controls
+from facejax.face import FaceModel, skin_positions
+from facejax.reduced import ReducedBasis, ReducedSolver, positions, solve_reduced
+from facejax.vision.camera import Camera, posed_camera, project
+
+FIT_CONTROLS = tuple(n for n in CONTROL_NAMES if not n.startswith("gaze_"))
+FIT_INDEX = np.array([CONTROL_NAMES.index(n) for n in FIT_CONTROLS])
+NFIT = len(FIT_CONTROLS)
+
+
+def fit_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """(NFIT,) lower and upper bounds of the fitted controls."""
+    lo, hi = control_bounds()
+    return lo[FIT_INDEX], hi[FIT_INDEX]
+
+
+def full_controls(u: jax.Array) -> jax.Array:
+    """(..., NFIT) fitted controls → (..., ncontrol) control vectors (gaze 0)."""
+    out = jnp.zeros((*u.shape[:-1], len(CONTROL_NAMES)), u.dtype)
+    return out.at[..., FIT_INDEX].set(u)
+
+
+class Observer(eqx.Module):
+    """Everything the observation needs besides the controls and the pose.
+
+    model, basis: the face and its reduced basis; camera: intrinsics and extrinsics (the head
+    pose is folded in per frame); vertices (n,) int: the mesh vertex of every feature point.
+    """
+
+    model: FaceModel
+    basis: ReducedBasis
+    camera: Camera
+    vertices: jax.Array
+    solver: ReducedSolver = eqx.field(static=True, default=ReducedSolver())
+
+    @property
+    def npoint(self) -> int:
+        return self.vertices.shape[0]
+
+
+def equilibrium_q(obs: Observer, u: jax.Array, q0: jax.Array | None = None) -> jax.Array:
+    """(r,) reduced coordinates of the face at static equilibrium for fitted controls ``u``."""
+    c = face_controls(obs.model, full_controls(u))
+    return solve_reduced(obs.model, obs.basis, c, q0, obs.solver)
+
+
+def points_3d(obs: Observer, u: jax.Array, q: jax.Array) -> jax.Array:
+    """(n, 3) m: the feature points (face frame) at reduced coordinates ``q`` under ``u``."""
+    c = face_controls(obs.model, full_controls(u))
+    return skin_positions(obs.model, positions(obs.model, obs.basis, c, q))[obs.vertices]
+
+
+def project_points(obs: Observer, pose: jax.Array, p: jax.Array) -> jax.Array:
+    """(n, 2) px: face-frame points ``p`` seen through the camera after head pose ``pose`` (6,)
+    (axis-angle rad, translation m; x_world = R x + t)."""
+    return project(posed_camera(obs.camera, pose[:3], pose[3:]), p)
+
+
+def observe(obs: Observer, u: jax.Array, pose: jax.Array,
+            q0: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """(uv (n, 2) px, q (r,)): the features of fitted controls ``u`` (NFIT,) and head pose
+    ``pose`` (6,), with the equilibrium's reduced coordinates (warm-started from ``q0``)."""
+    q = equilibrium_q(obs, u, q0)
+    return project_points(obs, pose, points_3d(obs, u, q)), q
+
+
+def skin(obs: Observer, u: jax.Array, q: jax.Array) -> jax.Array:
+    """(nvert, 3) m: the whole skin surface at ``(u, q)`` (for resynthesis)."""
+    c = face_controls(obs.model, full_controls(u))
+    return skin_positions(obs.model, positions(obs.model, obs.basis, c, q))

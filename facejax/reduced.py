@@ -1,0 +1,301 @@
+"""Reduced (subspace) equilibrium of the face: the fast, differentiable path for fitting.
+
+The full quasi-static solve (:func:`facejax.integrate.equilibrium`) works on every lattice
+coordinate (10k on level 0) by Newton–CG; its tangent with respect to 40 controls costs 40
+ill-conditioned CG solves (~11 s on level 0, measured). Fitting needs that Jacobian at every
+solver iteration of every frame, so it solves the same energy in a low-dimensional subspace
+instead (the reduced deformable models of Barbič & James 2005):
+
+    x(q, c) = carry(origin + Φ q, pose(c))
+
+``origin`` (nfree, 3) is the neutral face (the rest state under gravity), ``Φ`` (3·nfree, r) an
+orthonormal basis of tissue displacements, and ``carry`` moves every column rigidly with its
+bone by the jaw and eyelid controls (so a basis vector learned with the jaw closed stays valid
+as the jaw opens: the subspace is co-rotational with the mandible). ``q`` minimises the full
+potential energy Π(x(q, c); c) — the same tissue, muscle, contact and gravity energies, only
+restricted — by dense Newton in r ≈ 60–100 unknowns, back-tracked on the energy, and is
+differentiated by the implicit function theorem (one r×r solve per tangent).
+
+The basis comes from full-model snapshots (:func:`build_basis`): the static response of every
+control alone at full strength, the six basic expressions, jaw and lid positions, and the
+linear responses (tangents) to every control at neutral, compressed by SVD. It is built once
+per face (a minute on level 0) and cached on disk (:func:`load_or_build_basis`).
+:func:`subspace_error` measures the restriction against the full solve.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from functools import partial
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from facejax.face import (
+    Controls,
+    FaceModel,
+    _hinge,
+    kinematic_pose,
+    potential_energy,
+    rotate_about_axis,
+)
+from facejax.integrate import EquilibriumSolver, backtrack, equilibrium
+from facejax.tissue import forces as tf
+
+BASIS_VERSION = 1
+
+
+class ReducedBasis(eqx.Module):
+    """origin (nfree, 3) m: the neutral face; basis (nfree, 3, r): orthonormal displacement
+    modes (‖Φ q‖ = ‖q‖, so q is in metres); singular (r,) the snapshot singular values kept."""
+
+    origin: jax.Array
+    basis: jax.Array
+    singular: jax.Array
+
+    @property
+    def rank(self) -> int:
+        return self.basis.shape[-1]
+
+
+def _rotate(model: FaceModel, x: jax.Array, angle: jax.Array) -> jax.Array:
+    origin, axis = _hinge(model)
+    return rotate_about_axis(x, origin, axis, angle * jnp.tile(model.mandible, model.nlayer))
+
+
+def carry(model: FaceModel, y: jax.Array, pose: jax.Array) -> jax.Array:
+    """(nfree, 3): jaw-closed, lids-open node positions ``y`` moved with their bone to ``pose``
+    (jaw rad, eyelid l, eyelid r) — :func:`facejax.face.kinematic_guess` for any ``y``."""
+    shift = jnp.einsum("e,evk->vk", pose[1:], model.lid_shift)
+    return _rotate(model, y + jnp.tile(shift, (model.nlayer, 1)), pose[0])
+
+
+def uncarry(model: FaceModel, x: jax.Array, pose: jax.Array) -> jax.Array:
+    """The exact inverse of :func:`carry`: positions ``x`` at ``pose`` back to jaw closed."""
+    shift = jnp.einsum("e,evk->vk", pose[1:], model.lid_shift)
+    return _rotate(model, x, -pose[0]) - jnp.tile(shift, (model.nlayer, 1))
+
+
+def positions(model: FaceModel, rb: ReducedBasis, controls: Controls, q: jax.Array) -> jax.Array:
+    """(nfree, 3) m: the lattice at reduced coordinates ``q`` (r,) under ``controls``."""
+    return carry(model, rb.origin + rb.basis @ q, kinematic_pose(controls))
+
+
+def reduced_energy(q: jax.Array, args) -> jax.Array:
+    """Π(x(q, c); c), J: the full potential energy restricted to the subspace."""
+    model, rb, controls = args
+    return potential_energy(model, positions(model, rb, controls, q), controls)
+
+
+class ReducedSolver(eqx.Module):
+    """Dense Newton on the reduced energy: at most ``newton_steps`` updates, stopping when an
+    update is below ``tol`` metres."""
+
+    newton_steps: int = 12
+    tol: float = 1e-8
+
+
+def _hessian(q, args):
+    return jax.jacfwd(jax.grad(reduced_energy))(q, args)
+
+
+def _newton_solve(args, q0, solver: ReducedSolver):
+    grad = jax.grad(reduced_energy)
+    floor = 16 * jnp.finfo(q0.dtype).eps * jnp.max(jnp.abs(args[1].origin))
+    tol = jnp.maximum(solver.tol, floor)
+
+    def cond(c):
+        _, k, size = c
+        return (k < solver.newton_steps) & (size > tol)
+
+    def body(c):
+        q, k, _ = c
+        g = grad(q, args)
+        h = _hessian(q, args)
+        # A symmetric positive definite Hessian is expected near a stable state; the small shift
+        # keeps the step defined where a buckling direction makes it indefinite.
+        h = 0.5 * (h + h.T)
+        shift = 1e-9 * jnp.trace(h) / q.shape[0]
+        dq = jnp.linalg.solve(h + shift * jnp.eye(q.shape[0], dtype=q.dtype), g)
+        dq = backtrack(lambda z: reduced_energy(z, args), q, dq)
+        return q - dq, k + 1, jnp.max(jnp.abs(dq))
+
+    init = (q0, jnp.zeros((), jnp.int32), jnp.full((), jnp.inf, q0.dtype))
+    return jax.lax.while_loop(cond, body, init)[0]
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _root(args, q0, solver):
+    return _newton_solve(args, q0, solver)
+
+
+@_root.defjvp
+def _root_jvp(solver, primals, tangents):
+    args, q0 = primals
+    q = _root(args, q0, solver)
+    grad = jax.grad(reduced_energy)
+    _, rhs = jax.jvp(lambda a: grad(q, a), (args,), (tangents[0],))
+    h = _hessian(q, args)
+    h = 0.5 * (h + h.T)
+    return q, -jnp.linalg.solve(h, rhs)
+
+
+def solve_reduced(model: FaceModel, rb: ReducedBasis, controls: Controls,
+                  q0: jax.Array | None = None,
+                  solver: ReducedSolver = ReducedSolver()) -> jax.Array:
+    """(r,) reduced coordinates of the static equilibrium under ``controls``.
+
+    Differentiable with respect to the model, basis and controls by the implicit function
+    theorem (the Newton iterations are not differentiated). ``q0`` warm-starts (default 0: the
+    neutral face carried with the jaw and lids). Traceable: call it inside your own jit.
+    """
+    q0 = jnp.zeros(rb.rank, rb.origin.dtype) if q0 is None else q0
+    return _root((model, rb, controls), jax.lax.stop_gradient(q0), solver)
+
+
+def coarse_space(model: FaceModel, rb: ReducedBasis) -> tuple[jax.Array, jax.Array]:
+    """``(Φ, (ΦᵀK₀Φ)⁻¹)`` with K₀ the Hessian at the neutral face: the coarse space that
+    :func:`facejax.integrate.equilibrium` adds to its CG preconditioner."""
+    c = Controls.zeros(model)
+    h = _hessian(jnp.zeros(rb.rank, rb.origin.dtype), (model, rb, c))
+    return rb.basis, jnp.linalg.inv(0.5 * (h + h.T))
+
+
+def stationarity(model: FaceModel, rb: ReducedBasis, controls: Controls, q: jax.Array):
+    """‖∂Π/∂q‖ (N): the reduced residual, for convergence flags."""
+    return jnp.linalg.norm(jax.grad(reduced_energy)(q, (model, rb, controls)))
+
+
+# ----------------------------------------------------------------------------- basis (host)
+
+
+def _snapshot_controls(model: FaceModel) -> np.ndarray:
+    """(nsnap, ncontrol) control vectors whose full equilibria span the basis."""
+    from facejax.controls import CONTROL_NAMES, JAW_OPEN_MAX
+    from facejax.expressions import BASIC_EXPRESSIONS, expression_controls
+
+    n = len(CONTROL_NAMES)
+    muscles = [i for i, name in enumerate(CONTROL_NAMES) if i < model.muscles.nmuscle]
+    rows = []
+    for i in muscles:
+        u = np.zeros(n)
+        u[i] = 1.0
+        rows.append(u)
+    jaw = CONTROL_NAMES.index("jaw_open")
+    for f in (0.3, 0.6, 1.0):
+        u = np.zeros(n)
+        u[jaw] = f * JAW_OPEN_MAX
+        rows.append(u)
+    for name in ("eyelid_close_l", "eyelid_close_r"):
+        u = np.zeros(n)
+        u[CONTROL_NAMES.index(name)] = 1.0
+        rows.append(u)
+    for e in BASIC_EXPRESSIONS:
+        if e != "neutral":
+            rows.append(np.asarray(expression_controls(e, 1.0), float))
+    return np.stack(rows)
+
+
+def build_basis(model: FaceModel, max_rank: int = 96, rtol: float = 2e-4,
+                on_snapshot=None) -> ReducedBasis:
+    """Snapshots of the full model (:func:`_snapshot_controls` equilibria and the tangents at
+    neutral), un-carried to the jaw-closed frame, compressed by SVD: modes whose singular value
+    exceeds ``rtol`` × the largest, at most ``max_rank``. ``on_snapshot()`` ticks progress."""
+    from facejax.controls import face_controls
+
+    dtype = model.rest.dtype
+    full = EquilibriumSolver(newton_steps=16, tol=1e-8, cg_rtol=1e-3, cg_max_steps=300)
+    neutral = equilibrium(model, Controls.zeros(model), solver=EquilibriumSolver())
+    origin = neutral.x
+    snaps = []
+    for u in _snapshot_controls(model):
+        c = face_controls(model, jnp.asarray(u, dtype))
+        x = equilibrium(model, c, solver=full).x
+        snaps.append(np.asarray(uncarry(model, x, kinematic_pose(c)) - origin).ravel())
+        if on_snapshot is not None:
+            on_snapshot()
+
+    # Linear responses at neutral (per unit control), scaled to a typical displacement.
+    def neutral_response(u):
+        c = face_controls(model, u)
+        return uncarry(model, equilibrium(model, c, x0=origin, solver=full).x, kinematic_pose(c))
+
+    ncontrol = len(_snapshot_controls(model)[0])
+    tangents = jax.jacfwd(neutral_response)(jnp.zeros(ncontrol, dtype))  # (nfree, 3, ncontrol)
+    t = np.asarray(tangents).reshape(-1, ncontrol).T
+    if on_snapshot is not None:
+        on_snapshot()
+    d = np.concatenate([np.stack(snaps), t], 0).astype(np.float64)
+    d = d[np.linalg.norm(d, axis=1) > 0]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)  # every snapshot counts, big or small
+    _, s, vt = np.linalg.svd(d, full_matrices=False)
+    r = int(min(max_rank, np.sum(s > rtol * s[0])))
+    basis = vt[:r].T.reshape(model.nfree, 3, r)
+    return ReducedBasis(origin=origin, basis=jnp.asarray(basis, dtype),
+                        singular=jnp.asarray(s[:r], dtype))
+
+
+def snapshot_count(model: FaceModel) -> int:
+    """How many times :func:`build_basis` calls ``on_snapshot``."""
+    return len(_snapshot_controls(model)) + 1
+
+
+def model_key(model: FaceModel) -> str:
+    """A hash of every array of the model (and the basis recipe's version): the cache key."""
+    h = hashlib.sha256(f"reduced-basis-v{BASIS_VERSION}".encode())
+    for leaf in jax.tree_util.tree_leaves(model):
+        a = np.asarray(leaf)
+        h.update(str((a.shape, a.dtype.str)).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:24]
+
+
+def cache_dir() -> Path:
+    """``$FACEJAX_CACHE`` or ``$XDG_CACHE_HOME/facejax`` (default ``~/.cache/facejax``)."""
+    if os.environ.get("FACEJAX_CACHE"):
+        return Path(os.environ["FACEJAX_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "facejax"
+
+
+def load_or_build_basis(model: FaceModel, on_snapshot=None, cache: bool = True) -> ReducedBasis:
+    """:func:`build_basis`, cached on disk by :func:`model_key` (written atomically)."""
+    from facejax.atomic import atomic_path
+
+    path = cache_dir() / "reduced" / f"{model_key(model)}.npz"
+    dtype = model.rest.dtype
+    if cache and path.exists():
+        try:
+            with np.load(path) as z:
+                return ReducedBasis(*(jnp.asarray(z[k], dtype)
+                                      for k in ("origin", "basis", "singular")))
+        except (OSError, KeyError, ValueError):
+            pass  # a damaged cache file is rebuilt
+    rb = build_basis(model, on_snapshot=on_snapshot)
+    if cache:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, origin=np.asarray(rb.origin), basis=np.asarray(rb.basis),
+                         singular=np.asarray(rb.singular))
+    return rb
+
+
+def subspace_error(model: FaceModel, rb: ReducedBasis, controls: np.ndarray,
+                   vertices: np.ndarray) -> np.ndarray:
+    """(n,) m: the largest distance between reduced and full equilibria over ``vertices`` for
+    each control vector of ``controls`` (n, ncontrol)."""
+    from facejax.controls import face_controls
+
+    out = []
+    solve = eqx.filter_jit(solve_reduced)
+    for u in controls:
+        c = face_controls(model, jnp.asarray(u, model.rest.dtype))
+        xr = positions(model, rb, c, solve(model, rb, c))
+        xf = equilibrium(model, c).x
+        out.append(float(jnp.max(tf.safe_norm(xr[vertices] - xf[vertices]))))
+    return np.asarray(out)
