@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import time
 from pathlib import Path
 
@@ -18,13 +20,68 @@ def check_out(out: Path, force: bool) -> None:
         return
     cfg = out / "config.json"
     try:
-        ok = isinstance(json.loads(cfg.read_text()).get("command"), str)
+        data = json.loads(cfg.read_text())
+        # a command's config.json names it; `facejax run` writes the resolved config itself
+        ok = isinstance(data.get("command"), str) or isinstance(data.get("experiment"), dict)
     except (OSError, ValueError, AttributeError):
         ok = False
     if not ok:
         raise FacejaxError(
             f"--out {out} is a non-empty folder that is not a facejax results folder; choose "
             "another path or pass --force to replace it")
+
+
+# ----------------------------------------------------------------------------- argparse types
+
+
+def number_arg(name):
+    """An argparse type for a finite float (range checks come later, as one-line errors)."""
+    def parse(text):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number, got {text!r}")
+        return value
+    return parse
+
+
+def positive_number(name):
+    """An argparse type for a finite float > 0."""
+    base = number_arg(name)
+
+    def parse(text):
+        value = base(text)
+        if value <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be positive, got {text!r}")
+        return value
+    return parse
+
+
+def integer_arg(name):
+    """An argparse type for an integer (range checks come later, as one-line errors)."""
+    def parse(text):
+        try:
+            return int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+    return parse
+
+
+def positive_integer(name):
+    """An argparse type for an integer > 0."""
+    base = integer_arg(name)
+
+    def parse(text):
+        value = base(text)
+        if value <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be a positive integer, got {text!r}")
+        return value
+    return parse
+
+
+# ----------------------------------------------------------------------------- results
 
 
 def versions() -> dict:
@@ -74,6 +131,25 @@ def progress(console):
     return Progress(SpinnerColumn(finished_text="[green]✓"), TextColumn("{task.description}"),
                     BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
                     console=console, transient=False)
+
+
+class NullProgress:
+    """The part of rich's ``Progress`` that kinds use, doing nothing (library calls, tests)."""
+
+    def add_task(self, description: str, total: float | None = None, **_) -> int:
+        return 0
+
+    def advance(self, task: int, advance: float = 1) -> None:
+        pass
+
+    def update(self, task: int, **_) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 
 
 def scale(img, factor: float):

@@ -42,6 +42,8 @@ from facejax.commands.common import (
     check_out,
     compiled,
     diverged,
+    number_arg,
+    positive_number,
     progress,
     scale,
     versions,
@@ -254,31 +256,6 @@ def figures_table(fig: dict, title: str):
 
 
 # ----------------------------------------------------------------------------- registration
-
-
-def number_arg(name):
-    """An argparse type for a finite float (range checks come later, as one-line errors)."""
-    def parse(text):
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number, got {text!r}")
-        return value
-    return parse
-
-
-def positive_number(name):
-    """An argparse type for a finite float > 0."""
-    base = number_arg(name)
-
-    def parse(text):
-        value = base(text)
-        if value <= 0:
-            raise argparse.ArgumentTypeError(f"{name} must be positive, got {text!r}")
-        return value
-    return parse
 
 
 def register(subparsers) -> None:

@@ -23,8 +23,8 @@ import json
 import time
 from pathlib import Path
 
-from facejax.commands.common import check_out, progress, versions, write_png
-from facejax.commands.face import add_face_arguments, build, face_spec, figures, positive_number
+from facejax.commands.common import check_out, positive_number, progress, versions, write_png
+from facejax.commands.face import add_face_arguments, build, face_spec, figures
 from facejax.errors import FacejaxError
 
 DEFAULT_OUT = "results/simulate"

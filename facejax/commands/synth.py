@@ -32,13 +32,13 @@ The folder is built beside ``--out`` and renamed onto it when complete.
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from pathlib import Path
 
 import numpy as np
 
+from facejax.commands.common import integer_arg, number_arg
 from facejax.errors import FacejaxError
 
 DEFAULT_OUT = "results/synth"
@@ -62,26 +62,6 @@ MAX_NOISE = 0.5
 
 NEUTRAL_MESH = "face_neutral.ply"  # read by facejax track beside clip.json
 
-def _number(name):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"{name} must be finite, got {text!r}")
-        return v
-    return parse
-
-
-def _integer(name):
-    def parse(text):
-        try:
-            return int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-    return parse
-
 
 def register(subparsers) -> None:
     from facejax.commands.face import add_face_arguments
@@ -101,27 +81,27 @@ def register(subparsers) -> None:
     m.add_argument("--head-motion", choices=HEAD_MOTIONS, default="none",
                    help="rigid head motion: none (default), nod (pitch), shake (yaw), turn (one "
                         "slow yaw cycle over the clip) or random (smooth, every axis, --seed)")
-    m.add_argument("--head-amplitude", type=_number("--head-amplitude"), default=15.0,
+    m.add_argument("--head-amplitude", type=number_arg("--head-amplitude"), default=15.0,
                    metavar="DEG", help="peak rotation of the head motion, degrees (default 15)")
     r = p.add_argument_group("rendering")
-    r.add_argument("--size", type=_integer("--size"), nargs=2, default=(512, 512),
+    r.add_argument("--size", type=integer_arg("--size"), nargs=2, default=(512, 512),
                    metavar=("W", "H"), help="frame width and height, pixels (default 512 512)")
-    r.add_argument("--fps", type=_number("--fps"), default=None, metavar="F",
+    r.add_argument("--fps", type=number_arg("--fps"), default=None, metavar="F",
                    help="frame rate of the rollout and video (default: the timeline's, else 30)")
-    r.add_argument("--duration", type=_number("--duration"), default=None, metavar="S",
+    r.add_argument("--duration", type=number_arg("--duration"), default=None, metavar="S",
                    help="seconds to simulate (default: the timeline's)")
     r.add_argument("--light", choices=tuple(LIGHTS), default="default",
                    help="lighting preset: default (key light from the upper left), frontal, "
                         "left, right, top, flat (ambient only)")
-    r.add_argument("--light-azimuth", type=_number("--light-azimuth"), default=None,
+    r.add_argument("--light-azimuth", type=number_arg("--light-azimuth"), default=None,
                    metavar="DEG", help="key-light direction: degrees toward image right "
                                        "(0 = from the camera; -90..90)")
-    r.add_argument("--light-elevation", type=_number("--light-elevation"), default=None,
+    r.add_argument("--light-elevation", type=number_arg("--light-elevation"), default=None,
                    metavar="DEG", help="key-light direction: degrees up (-90..90)")
-    r.add_argument("--noise", type=_number("--noise"), default=0.0, metavar="SIGMA",
+    r.add_argument("--noise", type=number_arg("--noise"), default=0.0, metavar="SIGMA",
                    help="Gaussian image noise, standard deviation in [0, 1] intensity units "
                         "(e.g. 0.0196 = 5/255; default 0)")
-    r.add_argument("--seed", type=_integer("--seed"), default=0, metavar="N",
+    r.add_argument("--seed", type=integer_arg("--seed"), default=0, metavar="N",
                    help="seed of the image noise and of --head-motion random (default 0)")
     r.add_argument("--lossless", action="store_true",
                    help="also write video.mkv (FFV1, lossless): exact pixels for accuracy tests")

@@ -27,13 +27,20 @@ an existing ``--out`` is replaced only when empty or an earlier facejax results 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from pathlib import Path
 
 import numpy as np
 
+from facejax.commands.common import (
+    NullProgress,
+    check_out,
+    integer_arg,
+    number_arg,
+    positive_integer,
+    progress,
+)
 from facejax.errors import FacejaxError
 
 DEFAULT_OUT = "results/track"
@@ -45,25 +52,6 @@ GROUPS = (("jaw 0-16", range(0, 17)), ("brows 17-26", range(17, 27)),
 
 
 # ----------------------------------------------------------------------------- registration
-
-
-def _positive_int(name):
-    def parse(text):
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        return v
-    return parse
-
-
-def _float(name):
-    def parse(text):
-        try:
-            return float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-    return parse
 
 
 def register(subparsers) -> None:
@@ -95,7 +83,7 @@ def register(subparsers) -> None:
                         "--correspondence)")
     g.add_argument("--correspondence", metavar="FILE",
                    help='point -> vertex map for --import-tracks: JSON {"name": vertex}')
-    g.add_argument("--fov", type=_float("--fov"), default=DEFAULT_FOV, metavar="DEG",
+    g.add_argument("--fov", type=number_arg("--fov"), default=DEFAULT_FOV, metavar="DEG",
                    help="horizontal field of view of the nominal camera used without a camera "
                         f"file (default {DEFAULT_FOV:g})")
     f = p.add_argument_group("face model", "the generic face (--level) or an imported one "
@@ -107,10 +95,10 @@ def register(subparsers) -> None:
                    help="landmark JSON of --mesh: name or iBUG index -> vertex index")
     f.add_argument("--units", metavar="UNIT", help="length unit of --mesh: m, cm or mm")
     t = p.add_argument_group("tracker")
-    t.add_argument("--skin-points", type=_positive_int("--skin-points"), default=80,
+    t.add_argument("--skin-points", type=integer_arg("--skin-points"), default=80,
                    metavar="N", help="extra skin points beyond the 68 landmarks when there "
                                      "is no clip.json (default 80)")
-    t.add_argument("--window", type=_positive_int("--window"), default=21, metavar="PX",
+    t.add_argument("--window", type=positive_integer("--window"), default=21, metavar="PX",
                    help="template window, odd pixels (default 21)")
     p.set_defaults(handler=cmd_track)
 
@@ -229,6 +217,25 @@ def _neutral_face(face, path: Path):
 def cmd_track(args) -> int:
     from rich.console import Console
 
+    from facejax.atomic import atomic_path
+
+    inputs = _inputs(args)
+    out = Path(args.out)
+    check_out(out, args.force)
+    console = Console(stderr=True)
+    with progress(console) as prog, atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        meta = track_into(tmp, args, inputs, prog)
+    console.print(_summary_table(meta))
+    print(f"results: {out}")
+    return 0
+
+
+def track_into(folder: Path, args, inputs=None, prog=None) -> dict:
+    """Track ``args.video`` (the options of ``facejax track`` as a namespace) and write the
+    results files into ``folder`` (which must exist); returns the ``features.json`` dict.
+    ``inputs``: :func:`_inputs` of ``args`` (computed when None); ``prog``: a rich
+    ``Progress`` for the stages (none when None)."""
     from facejax.commands.face import load_spec
     from facejax.vision import track as T
     from facejax.vision import tracks_io as io
@@ -236,138 +243,132 @@ def cmd_track(args) -> int:
     from facejax.vision.headpose import track_head_pose
     from facejax.vision.video import iter_video, video_fps
 
+    prog = NullProgress() if prog is None else prog
     t_start = time.perf_counter()
-    video, clip, clip_path, camera, cam_source, spec, mode = _inputs(args)
-    out = Path(args.out)
-    _check_out(out, args.force)
-    console = Console(stderr=True)
+    video, clip, clip_path, camera, cam_source, spec, mode = inputs or _inputs(args)
+    tmp = Path(folder)
     timings: dict[str, float] = {}
     settings = T.TrackerSettings(window=args.window)
 
-    with _progress(console) as prog:
-        task = prog.add_task("loading the face model", total=None)
-        t = time.perf_counter()
-        face = load_spec(spec)
-        if clip is not None:
-            face = _neutral_face(face, clip_path.parent / "face_neutral.ply")
-            lv = clip.landmark_vertices
-            if lv.max() >= face.nvert:
-                raise FacejaxError(f"{clip_path}: landmark_vertices reach vertex {lv.max()}, but "
-                                   f"the face has {face.nvert} vertices (pass the clip's --level "
-                                   "or --mesh)")
+    task = prog.add_task("loading the face model", total=None)
+    t = time.perf_counter()
+    face = load_spec(spec)
+    if clip is not None:
+        face = _neutral_face(face, clip_path.parent / "face_neutral.ply")
+        lv = clip.landmark_vertices
+        if lv.max() >= face.nvert:
+            raise FacejaxError(f"{clip_path}: landmark_vertices reach vertex {lv.max()}, but "
+                               f"the face has {face.nvert} vertices (pass the clip's --level "
+                               "or --mesh)")
+    else:
+        lv = T.default_landmark_vertices(face, args.skin_points) if args.skin_points else \
+            face.ibug68
+    timings["face_s"] = time.perf_counter() - t
+    prog.update(task, total=1, completed=1)
+
+    fps = video_fps(video)
+    frames = iter_video(video)
+    frame0 = next(frames)  # FacejaxError here for a missing, corrupt or empty video
+    h, w = frame0.shape[:2]
+    if clip is not None and (clip.width, clip.height) != (w, h):
+        raise FacejaxError(f"{clip_path}: is for {clip.width}x{clip.height} frames but "
+                           f"{video} is {w}x{h}")
+    if fps <= 0 and clip is not None:
+        fps = clip.fps
+    cam = camera if camera is not None else T.nominal_camera(w, h, args.fov)
+    if camera is not None and (camera.width, camera.height) != (w, h):
+        raise FacejaxError(f"{cam_source}: the camera is for {camera.width}x{camera.height} "
+                           f"images but {video} is {w}x{h}")
+    cam_desc = cam_source or f"nominal (frontal, {args.fov:g} deg horizontal field of view)"
+    nframe = _frame_count(video)
+
+    task = prog.add_task("placing points on frame 0", total=None)
+    t = time.perf_counter()
+    if mode == "--import-tracks":
+        tracks = _import(args, face, w, h, fps, nframe)
+    else:
+        if mode == "camera":
+            pose0 = None if clip is None else clip.head_pose0
+            points = T.init_from_camera(frame0, face, cam, lv, pose0, settings)
+        elif mode == "--landmarks":
+            uv68 = io.read_landmarks_2d(args.landmarks)
+            points = T.init_from_landmarks(frame0, uv68, face, cam, lv, settings,
+                                           source=str(args.landmarks))
+        elif mode == "--landmark-model":
+            points = T.init_from_facemark(frame0, args.landmark_model, face, cam, lv,
+                                          settings=settings, source=str(video))
         else:
-            lv = T.default_landmark_vertices(face, args.skin_points) if args.skin_points else \
-                face.ibug68
-        timings["face_s"] = time.perf_counter() - t
+            points = T.init_from_box(frame0, face, cam, lv, settings=settings,
+                                     source=str(video))
+        timings["init_s"] = time.perf_counter() - t
         prog.update(task, total=1, completed=1)
+        geometry = T.face_geometry(face, points.ids, points.vertices, cam,
+                                   camera_known=camera is not None)
+        task = prog.add_task(f"tracking {points.npoint} points", total=nframe)
 
-        fps = video_fps(video)
-        frames = iter_video(video)
-        frame0 = next(frames)  # FacejaxError here for a missing, corrupt or empty video
-        h, w = frame0.shape[:2]
-        if clip is not None and (clip.width, clip.height) != (w, h):
-            raise FacejaxError(f"{clip_path}: is for {clip.width}x{clip.height} frames but "
-                               f"{video} is {w}x{h}")
-        if fps <= 0 and clip is not None:
-            fps = clip.fps
-        cam = camera if camera is not None else T.nominal_camera(w, h, args.fov)
-        if camera is not None and (camera.width, camera.height) != (w, h):
-            raise FacejaxError(f"{cam_source}: the camera is for {camera.width}x{camera.height} "
-                               f"images but {video} is {w}x{h}")
-        cam_desc = cam_source or f"nominal (frontal, {args.fov:g} deg horizontal field of view)"
-        nframe = _frame_count(video)
+        def all_frames():
+            yield frame0
+            yield from frames
 
-        task = prog.add_task("placing points on frame 0", total=None)
-        t = time.perf_counter()
-        if mode == "--import-tracks":
-            tracks = _import(args, face, w, h, fps, nframe)
-        else:
-            if mode == "camera":
-                pose0 = None if clip is None else clip.head_pose0
-                points = T.init_from_camera(frame0, face, cam, lv, pose0, settings)
-            elif mode == "--landmarks":
-                uv68 = io.read_landmarks_2d(args.landmarks)
-                points = T.init_from_landmarks(frame0, uv68, face, cam, lv, settings,
-                                               source=str(args.landmarks))
-            elif mode == "--landmark-model":
-                points = T.init_from_facemark(frame0, args.landmark_model, face, cam, lv,
-                                              settings=settings, source=str(video))
-            else:
-                points = T.init_from_box(frame0, face, cam, lv, settings=settings,
-                                         source=str(video))
-            timings["init_s"] = time.perf_counter() - t
-            prog.update(task, total=1, completed=1)
-            geometry = T.face_geometry(face, points.ids, points.vertices, cam,
-                                       camera_known=camera is not None)
-            task = prog.add_task(f"tracking {points.npoint} points", total=nframe)
+        tracks = T.track_frames(all_frames(), points, geometry, settings, fps, str(video),
+                                progress=lambda k: prog.update(task, completed=k + 1))
+        prog.update(task, total=tracks.nframe, completed=tracks.nframe)
+        timings["track_s"] = tracks.info["track_s"]
+    if mode == "--import-tracks":
+        timings["import_s"] = time.perf_counter() - t
+        prog.update(task, total=1, completed=1)
+        task = prog.add_task("head pose", total=tracks.nframe)
+        geometry = T.face_geometry(face, tracks.ids, tracks.vertices, cam,
+                                   camera_known=camera is not None)
+        poses, rms = track_head_pose(tracks.uv, geometry.points, cam, tracks.confidence,
+                                     geometry.rigid, progress=lambda: prog.advance(task))
+        import dataclasses
 
-            def all_frames():
-                yield frame0
-                yield from frames
+        tracks = dataclasses.replace(tracks, head_pose=poses, pose_rms=rms)
 
-            tracks = T.track_frames(all_frames(), points, geometry, settings, fps, str(video),
-                                    progress=lambda k: prog.update(task, completed=k + 1))
-            prog.update(task, total=tracks.nframe, completed=tracks.nframe)
-            timings["track_s"] = tracks.info["track_s"]
-        if mode == "--import-tracks":
-            timings["import_s"] = time.perf_counter() - t
-            prog.update(task, total=1, completed=1)
-            task = prog.add_task("head pose", total=tracks.nframe)
-            geometry = T.face_geometry(face, tracks.ids, tracks.vertices, cam,
-                                       camera_known=camera is not None)
-            poses, rms = track_head_pose(tracks.uv, geometry.points, cam, tracks.confidence,
-                                         geometry.rigid, progress=lambda: prog.advance(task))
-            import dataclasses
+    summary = _summary(tracks, settings)
+    t = time.perf_counter()
+    io.write_features_csv(tmp / "features.csv", tracks.uv, tracks.confidence, tracks.ids)
+    io.write_head_pose_csv(tmp / "head_pose.csv", tracks.head_pose)
+    _plot_confidence(tmp / "confidence.png", tracks, settings, video)
+    task = prog.add_task("writing overlay.mp4", total=tracks.nframe)
+    _write_overlay(tmp / "overlay.mp4", video, tracks, fps,
+                   lambda: prog.advance(task))
+    timings["write_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t_start
+    meta = {
+        "command": "facejax track",
+        "scheme": tracks.scheme,
+        "video": str(video),
+        "image_size": [tracks.width, tracks.height],
+        "width": tracks.width,
+        "height": tracks.height,
+        "fps": tracks.fps,
+        "frames": tracks.nframe,
+        "points": tracks.npoint,
+        "point_ids": [int(i) for i in tracks.ids],
+        "landmark_vertices": [int(v) for v in tracks.vertices],
+        "names": None if tracks.names is None else list(tracks.names),
+        "init": {"method": tracks.method, **_jsonable(tracks.info)},
+        "tracker": tracks.settings,
+        "camera": camera_to_json(cam),
+        "camera_source": cam_desc,
+        "head_pose_convention": "x_world = R(r) x_face + t (facejax.vision.camera."
+                                "head_pose_transform), r axis-angle rad, t m",
+        "face": spec,
+        "clip": None if clip is None else str(clip_path),
+        "summary": summary,
+        "timings_s": {k: round(v, 4) for k, v in timings.items()},
+        "files": ["config.json", "confidence.png", "features.csv", "features.json",
+                  "head_pose.csv", "overlay.mp4"],
+    }
+    from facejax.atomic import write_json
 
-            tracks = dataclasses.replace(tracks, head_pose=poses, pose_rms=rms)
+    write_json(tmp / "features.json", meta)
+    write_json(tmp / "config.json", _config(args, spec, mode, cam_desc, settings))
+    return meta
 
-        summary = _summary(tracks, settings)
-        from facejax.atomic import atomic_path
 
-        with atomic_path(out) as tmp:
-            tmp.mkdir(parents=True)
-            t = time.perf_counter()
-            io.write_features_csv(tmp / "features.csv", tracks.uv, tracks.confidence, tracks.ids)
-            io.write_head_pose_csv(tmp / "head_pose.csv", tracks.head_pose)
-            _plot_confidence(tmp / "confidence.png", tracks, settings, video)
-            task = prog.add_task("writing overlay.mp4", total=tracks.nframe)
-            _write_overlay(tmp / "overlay.mp4", video, tracks, fps,
-                           lambda: prog.advance(task))
-            timings["write_s"] = time.perf_counter() - t
-            timings["total_s"] = time.perf_counter() - t_start
-            meta = {
-                "command": "facejax track",
-                "scheme": tracks.scheme,
-                "video": str(video),
-                "image_size": [tracks.width, tracks.height],
-                "width": tracks.width,
-                "height": tracks.height,
-                "fps": tracks.fps,
-                "frames": tracks.nframe,
-                "points": tracks.npoint,
-                "point_ids": [int(i) for i in tracks.ids],
-                "landmark_vertices": [int(v) for v in tracks.vertices],
-                "names": None if tracks.names is None else list(tracks.names),
-                "init": {"method": tracks.method, **_jsonable(tracks.info)},
-                "tracker": tracks.settings,
-                "camera": camera_to_json(cam),
-                "camera_source": cam_desc,
-                "head_pose_convention": "x_world = R(r) x_face + t (facejax.vision.camera."
-                                        "head_pose_transform), r axis-angle rad, t m",
-                "face": spec,
-                "clip": None if clip is None else str(clip_path),
-                "summary": summary,
-                "timings_s": {k: round(v, 4) for k, v in timings.items()},
-                "files": ["config.json", "confidence.png", "features.csv", "features.json",
-                          "head_pose.csv", "overlay.mp4"],
-            }
-            from facejax.atomic import write_json
-
-            write_json(tmp / "features.json", meta)
-            write_json(tmp / "config.json", _config(args, spec, mode, cam_desc, settings))
-    console.print(_summary_table(meta))
-    print(f"results: {out}")
-    return 0
 
 
 def _import(args, face, w, h, fps, nframe):
@@ -448,39 +449,6 @@ def _config(args, spec, mode, cam_desc, settings) -> dict:
         "facejax": __version__,
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     }
-
-
-def _check_out(out: Path, force: bool) -> None:
-    """Refuse to replace a non-empty folder that is not a facejax results folder."""
-    if not out.exists() and not out.is_symlink():
-        return
-    if out.is_symlink() or not out.is_dir():
-        raise FacejaxError(f"--out {out} exists and is not a folder; choose another path")
-    if force or not any(out.iterdir()):
-        return
-    try:
-        ok = isinstance(json.loads((out / "config.json").read_text()).get("command"), str)
-    except (OSError, ValueError, AttributeError):
-        ok = False
-    if not ok:
-        raise FacejaxError(f"--out {out} is a non-empty folder that is not a facejax results "
-                           "folder; choose another path or pass --force to replace it")
-
-
-def _progress(console):
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        SpinnerColumn,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return Progress(SpinnerColumn(finished_text="[green]✓"), TextColumn("{task.description}"),
-                    BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
-                    console=console, transient=False)
 
 
 # ----------------------------------------------------------------------------- outputs

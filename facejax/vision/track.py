@@ -134,14 +134,12 @@ class TrackerSettings:
     visibility_high: float = 0.3
 
     def __post_init__(self):
-        if self.window < 5 or self.window % 2 == 0:
-            raise FacejaxError(f"tracker window must be odd and >= 5 pixels, got {self.window}")
-        if self.samples is not None and (self.samples < 5 or self.samples % 2 == 0
-                                         or self.samples > self.window):
-            raise FacejaxError(f"tracker samples must be odd, >= 5 and <= window, got "
-                               f"{self.samples}")
-        if self.flow_window < 5 or self.flow_window % 2 == 0:
-            raise FacejaxError(f"flow_window must be odd and >= 5 pixels, got {self.flow_window}")
+        for name, value, hi in (("window", self.window, None),
+                                ("samples", self.samples, self.window),
+                                ("flow_window", self.flow_window, None)):
+            if value is not None and (value < 5 or value % 2 == 0 or hi is not None and value > hi):
+                limit = " and <= window" if hi is not None else ""
+                raise FacejaxError(f"tracker {name} must be odd and >= 5{limit}, got {value}")
         if not 0 <= self.pyramid_levels <= 6:
             raise FacejaxError(f"pyramid_levels must be 0-6, got {self.pyramid_levels}")
         if not 0 < self.ncc_low < self.ncc_high <= 1:
