@@ -1,9 +1,10 @@
 """One typed config schema for every facejax command (TOML, YAML or JSON files).
 
-A config file has up to twelve sections; every key is optional and has the default listed
-below, so an empty file is a valid config. Values are checked strictly: unknown sections and
-keys, wrong types and out-of-range values are a :class:`~facejax.errors.FacejaxError` whose one
-line says where and what, ``FILE:section.key: expected X, got Y``, e.g.::
+A config file has up to twelve sections and a ``[sweep]`` table; every key is optional and has
+the default listed below, so an empty file is a valid config. Values are checked strictly:
+unknown sections and keys, wrong types and out-of-range values are a
+:class:`~facejax.errors.FacejaxError` whose one line says where and what,
+``FILE:section.key: expected X, got Y``, e.g.::
 
     cfg.toml:fit.solver: expected one of levenberg_marquardt, gauss_newton, bfgs, lbfgsb,
     projected_gradient, got 'adam'
@@ -22,6 +23,11 @@ API::
     dump_toml(cfg, comments=False) -> str                   # tomllib reads it back to cfg
     apply_overrides(cfg, {"fit.solver": "bfgs"}) -> Config  # dotted keys, for sweeps
     parse_override("fit.solver=bfgs") -> ("fit.solver", "bfgs")   # a --set KEY=VALUE argument
+
+A ``[sweep]`` table (:class:`SweepConfig`, run by ``facejax run``) maps dotted config keys to
+lists of values, ``"video.fps" = [15, 30]``, plus ``mode = "grid"`` (cartesian product, the
+default) or ``"zip"`` (the lists in step); each value is checked as its key would be, and
+``cfg.sweep.points()`` lists the points as override mappings.
 
 Sections are frozen dataclasses (``cfg.fit.solver``) that validate themselves on construction,
 so ``dataclasses.replace(cfg.fit, solver="adam")`` fails the same way. ``facejax config show
@@ -109,6 +115,7 @@ default)::
     supersample = 2             # render at this many times the size per axis (anti-aliasing)
     overlay_landmarks = false   # draw the landmarks on the frames
     noise_sigma = 0.0           # synth: Gaussian image noise, intensity in [0, 1]
+    head_motion = "none"        # synth: rigid head motion: none, nod, shake, turn, random
     head_rotation_deg = 0.0     # synth: amplitude of rigid head rotation, degrees
     head_translation_m = 0.0    # synth: amplitude of rigid head translation, m
 
@@ -188,6 +195,11 @@ default)::
     contact_sheet = true        # write contact sheets
     meshes = ["obj", "glb"]     # mesh formats written: obj, glb, ply
     dpi = 130                   # resolution of the plots, dots per inch
+
+    # A parameter sweep (facejax run): one sub-folder per point, summary.csv over them.
+    # Each key is a dotted config key with the list of its values, e.g.
+    # "video.fps" = [15, 30]; mode: grid (cartesian product) or zip (in step).
+    # [sweep]
 """
 
 from __future__ import annotations
@@ -639,6 +651,8 @@ class VideoConfig(Section):
                           Interval(1, 8))
     overlay_landmarks: bool = _f(False, "draw the landmarks on the frames")
     noise_sigma: float = _f(0.0, "synth: Gaussian image noise, intensity in [0, 1]", UNIT)
+    head_motion: Literal["none", "nod", "shake", "turn", "random"] = _f(
+        "none", "synth: rigid head motion: none, nod, shake, turn, random")
     head_rotation_deg: float = _f(0.0, "synth: amplitude of rigid head rotation, degrees",
                                   Interval(0.0, 90.0, True, False))
     head_translation_m: float = _f(0.0, "synth: amplitude of rigid head translation, m",
@@ -649,6 +663,8 @@ class VideoConfig(Section):
             self._bad("fourcc", "a 4-character codec name")
         if round(self.duration * self.fps) < 1:
             self._bad("duration", f"at least one frame (>= {1 / self.fps:.3g} s at video.fps)")
+        if self.head_translation_m > 0 and self.head_motion != "random":
+            self._bad("head_translation_m", "0 unless video.head_motion = 'random'")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -796,29 +812,145 @@ SECTIONS: dict[str, type[Section]] = {
                 NeckConfig, OutputConfig)
 }
 
+SWEEP_MODES = ("grid", "zip")
+MAX_SWEEP_POINTS = 10_000
+
+
+def _field_type(key: str):
+    """``(field, type)`` of a dotted ``section.key``, or None when it names no config key."""
+    section, dot, name = key.partition(".")
+    if section not in SECTIONS or not dot:
+        return None
+    return next(((f, tp) for f, tp in _fields(SECTIONS[section]) if f.name == name), None)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """A parameter sweep (facejax run): one sub-folder per point, summary.csv over them.
+
+    ``axes`` pairs a dotted config key with the tuple of its values (each validated as that
+    key); ``mode`` grid runs their cartesian product (the last key varying fastest), zip runs
+    the lists in step (all the same length). No axes: no sweep.
+    """
+
+    SECTION: ClassVar[str] = "sweep"
+    mode: Literal["grid", "zip"] = "grid"
+    axes: tuple[tuple[str, tuple], ...] = ()
+
+    def __post_init__(self):
+        if not (isinstance(self.mode, str) and self.mode in SWEEP_MODES):
+            raise ConfigError("sweep.mode", "one of " + ", ".join(SWEEP_MODES), _show(self.mode))
+        if not isinstance(self.axes, tuple | list):
+            raise ConfigError("sweep", "a table of dotted keys and lists", _show(self.axes))
+        axes, seen = [], set()
+        for item in self.axes:
+            if not (isinstance(item, tuple | list) and len(item) == 2):
+                raise ConfigError("sweep", "pairs (dotted key, values)", _show(item))
+            key, values = item
+            where = f"sweep.{_name(key)}"
+            ft = _field_type(key) if isinstance(key, str) else None
+            if ft is None:
+                raise ConfigError(where, "a dotted config key such as 'video.fps' (section.key)",
+                                  f"{_show(key)}{_suggest(key, _DOTTED)}")
+            if key in seen:
+                raise ConfigError(where, "each key once", "a repeated key")
+            seen.add(key)
+            f, tp = ft
+            what = describe(tp, f.metadata["check"], f.metadata["path"])
+            if not isinstance(values, list | tuple) or not values:
+                raise ConfigError(where, f"a non-empty list of values, each {what}",
+                                  _show(values))
+            if any(v is None for v in values):
+                raise ConfigError(where, f"a list of values, each {what} (TOML has no null)",
+                                  _show(values))
+            try:
+                conv = tuple(_convert(v, tp, f.metadata["check"], f.metadata["path"])
+                             for v in values)
+            except _Bad as bad:
+                raise ConfigError(where, f"a list of values, each {bad.expected or what}",
+                                  _show(values)) from None
+            axes.append((key, conv))
+        object.__setattr__(self, "axes", tuple(axes))
+        if self.mode == "zip" and len({len(v) for _, v in axes}) > 1:
+            raise ConfigError("sweep", "lists of one length with mode = 'zip'",
+                              ", ".join(f"{k}: {len(v)}" for k, v in axes))
+        if self.npoint > MAX_SWEEP_POINTS:
+            raise ConfigError("sweep", f"at most {MAX_SWEEP_POINTS} points", f"{self.npoint}")
+
+    @property
+    def npoint(self) -> int:
+        """Points of the sweep (0 without axes)."""
+        if not self.axes:
+            return 0
+        if self.mode == "zip":
+            return len(self.axes[0][1])
+        return math.prod(len(v) for _, v in self.axes)
+
+    def points(self) -> list[dict[str, Any]]:
+        """One ``{dotted key: value}`` override mapping per point, in run order."""
+        import itertools
+
+        keys = [k for k, _ in self.axes]
+        lists = [v for _, v in self.axes]
+        rows = zip(*lists, strict=True) if self.mode == "zip" else itertools.product(*lists)
+        return [dict(zip(keys, row, strict=True)) for row in rows] if keys else []
+
+    @classmethod
+    def from_table(cls, table: Any) -> SweepConfig:
+        """From a ``[sweep]`` table: ``mode`` and ``"section.key" = [values]`` (TOML's bare
+        dotted keys, which nest as ``section = {key = [...]}``, are read the same way)."""
+        if not isinstance(table, Mapping):
+            raise ConfigError("sweep", "a table of dotted keys and lists", _show(table))
+        mode, axes = "grid", []
+        for key, value in table.items():
+            if key == "mode":
+                mode = value
+            elif key in SECTIONS and isinstance(value, Mapping):
+                axes += [(f"{key}.{k}" if isinstance(k, str) else k, v)
+                         for k, v in value.items()]
+            else:
+                axes.append((key, value))
+        return cls(mode=mode, axes=tuple(axes))
+
+    def as_table(self) -> dict:
+        """The ``[sweep]`` table of plain types (``from_table`` reads it back)."""
+        return {"mode": self.mode, **{k: [_plain(v) for v in vs] for k, vs in self.axes}}
+
+
+def _section(cls):
+    return dataclasses.field(default_factory=cls)
+
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    """The whole configuration: one frozen section per table (``cfg.fit.solver``)."""
+    """The whole configuration: one frozen section per table (``cfg.fit.solver``), and the
+    sweep."""
 
-    experiment: ExperimentConfig = dataclasses.field(default_factory=ExperimentConfig)
-    face: FaceConfig = dataclasses.field(default_factory=FaceConfig)
-    tissue: TissueConfig = dataclasses.field(default_factory=TissueConfig)
-    integrator: IntegratorConfig = dataclasses.field(default_factory=IntegratorConfig)
-    muscles: MusclesConfig = dataclasses.field(default_factory=MusclesConfig)
-    camera: CameraConfig = dataclasses.field(default_factory=CameraConfig)
-    video: VideoConfig = dataclasses.field(default_factory=VideoConfig)
-    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
-    fit: FitConfig = dataclasses.field(default_factory=FitConfig)
-    transducer: TransducerConfig = dataclasses.field(default_factory=TransducerConfig)
-    neck: NeckConfig = dataclasses.field(default_factory=NeckConfig)
-    output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
+    experiment: ExperimentConfig = _section(ExperimentConfig)
+    face: FaceConfig = _section(FaceConfig)
+    tissue: TissueConfig = _section(TissueConfig)
+    integrator: IntegratorConfig = _section(IntegratorConfig)
+    muscles: MusclesConfig = _section(MusclesConfig)
+    camera: CameraConfig = _section(CameraConfig)
+    video: VideoConfig = _section(VideoConfig)
+    tracking: TrackingConfig = _section(TrackingConfig)
+    fit: FitConfig = _section(FitConfig)
+    transducer: TransducerConfig = _section(TransducerConfig)
+    neck: NeckConfig = _section(NeckConfig)
+    output: OutputConfig = _section(OutputConfig)
+    sweep: SweepConfig = _section(SweepConfig)
 
     def __post_init__(self):
-        for name, cls in SECTIONS.items():
+        for name, cls in (*SECTIONS.items(), ("sweep", SweepConfig)):
             value = getattr(self, name)
             if not isinstance(value, cls):
                 raise ConfigError(name, f"a {cls.__name__}", _show(value))
+
+
+def _unknown_section(source: str, where: Any, section: Any) -> FacejaxError:
+    return FacejaxError(
+        f"{source}:{_name(where)}: expected a section ({', '.join((*SECTIONS, 'sweep'))}), got "
+        f"unknown section {_show(section)}{_suggest(section, (*SECTIONS, 'sweep'))}")
 
 
 # ----------------------------------------------------------------------------- dict form
@@ -837,10 +969,14 @@ def config_from_dict(data: Any, source: str = "<dict>") -> Config:
         raise FacejaxError(f"{source}: expected a table of sections, got {_show(data)}")
     sections = {}
     for name, table in data.items():
+        if name == "sweep":
+            try:
+                sections[name] = SweepConfig.from_table(table)
+            except ConfigError as err:
+                raise err.at(source) from None
+            continue
         if name not in SECTIONS:
-            raise FacejaxError(
-                f"{source}:{_name(name)}: expected a section ({', '.join(SECTIONS)}), got "
-                f"unknown section {_show(name)}{_suggest(name, SECTIONS)}")
+            raise _unknown_section(source, name, name)
         cls = SECTIONS[name]
         if not isinstance(table, Mapping):
             raise ConfigError(name, f"a table of [{name}] keys", _show(table), source)
@@ -863,10 +999,13 @@ def _plain(value):
 
 
 def config_to_dict(cfg: Config) -> dict:
-    """``{section: {key: value}}`` of plain types (lists for tuples, None for unset keys)."""
-    return {name: {f.name: _plain(getattr(getattr(cfg, name), f.name))
+    """``{section: {key: value}}`` of plain types (lists for tuples, None for unset keys), and
+    ``"sweep": {"mode": ..., "section.key": [values], ...}``."""
+    data = {name: {f.name: _plain(getattr(getattr(cfg, name), f.name))
                    for f, _ in _fields(SECTIONS[name])}
             for name in SECTIONS}
+    data["sweep"] = cfg.sweep.as_table()
+    return data
 
 
 # ----------------------------------------------------------------------------- files
@@ -959,10 +1098,17 @@ def apply_overrides(cfg: Config, overrides: Mapping, source: str = "<overrides>"
             raise FacejaxError(f"{source}:{_name(key)}: expected a dotted key such as "
                                f"'fit.solver', got {_show(key)}")
         section, dot, name = key.partition(".")
+        if section == "sweep":  # "sweep.mode", "sweep.video.fps" or a whole "sweep" table
+            if dot:
+                data["sweep"][name] = value
+            elif isinstance(value, Mapping):
+                data["sweep"] = dict(value)
+            else:
+                raise ConfigError("sweep", "a table of dotted keys and lists", _show(value),
+                                  source)
+            continue
         if section not in SECTIONS:
-            raise FacejaxError(
-                f"{source}:{_name(key)}: expected a section ({', '.join(SECTIONS)}), got "
-                f"unknown section {_show(section)}{_suggest(section, SECTIONS)}")
+            raise _unknown_section(source, key, section)
         if not dot:
             if not isinstance(value, Mapping):
                 raise ConfigError(section, f"a table of [{section}] keys", _show(value), source)
@@ -1061,4 +1207,22 @@ def dump_toml(cfg: Config, comments: bool = False, width: int = 96) -> str:
             else:
                 lines.append(line)
         lines.append("")
+    lines += _dump_sweep(cfg.sweep, comments)
     return "\n".join(lines)
+
+
+_DOTTED = tuple(f"{s}.{f.name}" for s, cls in SECTIONS.items() for f, _ in _fields(cls))
+
+
+def _dump_sweep(sweep: SweepConfig, comments: bool) -> list[str]:
+    if comments:
+        lines = [f"# {SweepConfig.__doc__.strip().splitlines()[0]}",
+                 "# Each key is a dotted config key with the list of its values, e.g.",
+                 '# "video.fps" = [15, 30]; mode: grid (cartesian product) or zip (in step).']
+    else:
+        lines = []
+    if not sweep.axes and sweep.mode == "grid":
+        return [*lines, "# [sweep]", ""] if comments else lines
+    lines += ["[sweep]", f"mode = {_toml_str(sweep.mode)}"]
+    lines += [f"{_toml_str(k)} = {_toml_value(v)}" for k, v in sweep.axes]
+    return [*lines, ""]
