@@ -71,14 +71,17 @@ def test_defaults_match_the_code():
     assert demo.size == cfg.camera.width == cfg.camera.height
 
 
-def test_neck_section_is_the_neck_schema():
+def test_facejax_neck_reads_the_shared_schema():
     from facejax.neck import cli as neck_cli
 
     fields = {f.name: f.default for f in dataclasses.fields(C.NeckConfig)}
-    assert list(fields) == list(neck_cli.SCHEMA)
-    assert fields == {k: d for k, (_, d) in neck_cli.SCHEMA.items()}
-    for path in (ROOT / "configs").glob("neck_*.toml"):
-        assert C.load_config(path).neck.as_dict() == neck_cli.load_config(str(path)), path
+    assert neck_cli.load_config(None) == fields
+    paths = sorted((ROOT / "configs").glob("neck_*.toml"))
+    assert len(paths) >= 2
+    for path in paths:
+        cfg = C.load_config(path)
+        assert cfg.neck.as_dict() == neck_cli.load_config(str(path)), path
+        assert cfg.experiment.command in ("neck_simulate", "neck_fit"), path
 
 
 def test_optional_keys_default_to_none_and_every_key_is_documented():

@@ -199,10 +199,11 @@ def _matrix_to_rotvec(r):
 def test_config_validation(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text("[neck]\nduration = 0.5\nbogus = 1\n")
-    with pytest.raises(FacejaxError, match=r"c.toml:neck.bogus: unknown key"):
+    with pytest.raises(FacejaxError,
+                       match=r"c.toml:neck.bogus: expected a key of \[neck\].*unknown key 'bogus'"):
         load_config(str(p))
     p.write_text("[neck]\ntone = 'high'\n")
-    with pytest.raises(FacejaxError, match=r"neck.tone: expected float"):
+    with pytest.raises(FacejaxError, match=r"neck.tone: expected a number in \[0, 1\), got 'high'"):
         load_config(str(p))
     p.write_text("[neck]\ndt = 1\n")
     with pytest.raises(FacejaxError, match=r"neck.dt"):

@@ -1,8 +1,11 @@
 """``facejax neck``: simulate, fit activations to head motion, export MJCF.
 
-Config files are TOML with one ``[neck]`` table, strictly validated (unknown keys and wrong types
-are errors naming ``FILE:neck.key``)::
+Configs are the shared schema of :mod:`facejax.config` (TOML, YAML or JSON, strictly validated:
+unknown keys and wrong types are errors naming ``FILE:neck.key``); these commands read its
+``[neck]`` table (other sections are allowed, so one file also serves ``facejax run``)::
 
+    [experiment]
+    command = "neck_simulate"  # what `facejax run` runs (neck_simulate or neck_fit)
     [neck]
     duration = 1.0          # s
     dt = 0.001              # s
@@ -18,90 +21,26 @@ are errors naming ``FILE:neck.key``)::
     fps = 30                # video frame rate
     dynamic = true          # fit: refine through the dynamics
     maxiter = 60            # fit: iterations of the dynamic refinement
+
+The library functions :func:`simulate_into` and :func:`fit_into` write a results folder's files
+into a given folder (``facejax run`` calls them for its ``neck_simulate`` and ``neck_fit`` kinds).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import tomllib
 from pathlib import Path
 
 from facejax.errors import FacejaxError
 
-SCHEMA = {
-    "duration": (float, 1.0),
-    "dt": (float, 1e-3),
-    "curves": (str, "degroote"),
-    "stiffness_scale": (float, 1.0),
-    "tone": (float, 0.0),
-    "target": (list, None),
-    "reflex": (bool, False),
-    "impulse": (float, 0.0),
-    "impulse_time": (float, 0.1),
-    "excitation": (float, 0.0),
-    "fps": (int, 30),
-    "dynamic": (bool, True),
-    "maxiter": (int, 60),
-}
-
 
 def load_config(path: str | None) -> dict:
-    """Read and validate the ``[neck]`` table of a TOML file (defaults for what is missing)."""
-    cfg = {k: v for k, (_, v) in SCHEMA.items()}
-    if path is None:
-        return cfg
-    p = Path(path)
-    if not p.exists():
-        raise FacejaxError(f"{path}: no such config file")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise FacejaxError(f"{path}: invalid TOML ({err})") from None
-    for key in data:
-        if key != "neck":
-            raise FacejaxError(f"{path}:{key}: unknown table (expected [neck])")
-    table = data.get("neck", {})
-    if not isinstance(table, dict):
-        raise FacejaxError(f"{path}:neck: expected a table")
-    for key, value in table.items():
-        if key not in SCHEMA:
-            raise FacejaxError(f"{path}:neck.{key}: unknown key (known: {', '.join(SCHEMA)})")
-        typ, _ = SCHEMA[key]
-        if typ is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if typ is int and isinstance(value, bool) or not isinstance(value, typ):
-            raise FacejaxError(f"{path}:neck.{key}: expected {typ.__name__}, got {value!r}")
-        cfg[key] = value
-    _check(cfg, str(path))
-    return cfg
+    """The ``[neck]`` table of a config file as a dict (defaults for what is missing; ``target``
+    a list or None), validated by the shared schema (:func:`facejax.config.load_config`)."""
+    from facejax.config import load_config as load_shared
 
-
-def _check(cfg: dict, where: str) -> None:
-    def bad(key, msg):
-        raise FacejaxError(f"{where}:neck.{key}: {msg}")
-
-    if not cfg["duration"] > 0:
-        bad("duration", "must be > 0")
-    if not 0 < cfg["dt"] <= 0.01:
-        bad("dt", "must be in (0, 0.01] s")
-    if cfg["curves"] not in ("degroote", "mujoco"):
-        bad("curves", "must be 'degroote' or 'mujoco'")
-    if not cfg["stiffness_scale"] > 0:
-        bad("stiffness_scale", "must be > 0")
-    if not 0 <= cfg["tone"] < 1:
-        bad("tone", "must be in [0, 1)")
-    if not 0 <= cfg["excitation"] <= 1:
-        bad("excitation", "must be in [0, 1]")
-    if cfg["target"] is not None:
-        t = cfg["target"]
-        if len(t) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                  for v in t):
-            bad("target", "must be three numbers (flex, lat, axial) in degrees")
-    if cfg["fps"] < 1:
-        bad("fps", "must be >= 1")
-    if cfg["maxiter"] < 0:
-        bad("maxiter", "must be >= 0")
+    return load_shared(path).neck.as_dict()
 
 
 def register(subparsers) -> None:
@@ -166,99 +105,112 @@ def _progress():
 
 
 def cmd_simulate(args) -> int:
-    import jax.numpy as jnp
-    import numpy as np
-
-    from facejax.atomic import atomic_path, write_json
-    from facejax.neck import control as C
-    from facejax.neck import dynamics as D
-    from facejax.neck.inverse import matrix_to_quat, write_table_csv
+    from facejax.atomic import atomic_path
 
     cfg = load_config(args.config)
     if args.duration is not None:
         if not args.duration > 0:
             raise FacejaxError(f"--duration must be > 0, got {args.duration}")
         cfg["duration"] = args.duration
-    model = build_model(cfg)
-    steps = int(round(cfg["duration"] / cfg["dt"]))
     out = Path(args.out)
     with _progress() as prog, atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
         task = prog.add_task("neck simulate", total=4)
-        state0 = D.rest_state(model)
-        tau_ext = jnp.zeros((steps, model.ndof), dtype=model.dt.dtype)
-        sol = None
-        if cfg["target"] is not None:
-            r = C.euler_to_matrix(*[math.radians(v) for v in cfg["target"]])
-            sol = C.tension_control(model, r, cfg["tone"])
-            state0 = D.NeckState(q=sol.q, qd=jnp.zeros_like(sol.q), act=sol.act, t=state0.t)
-            u = jnp.broadcast_to(sol.act, (steps, model.nmuscle))
-        else:
-            u = jnp.full((steps, model.nmuscle), cfg["excitation"], dtype=model.dt.dtype)
-        if cfg["impulse"] != 0.0:
-            k0 = int(round(cfg["impulse_time"] / cfg["dt"]))
-            npulse = max(1, int(round(0.02 / cfg["dt"])))
-            q_at = state0.q
-            _, _, jv, _ = D.body_jacobians(model, q_at)
-            force = jnp.array([cfg["impulse"] / (npulse * cfg["dt"]), 0.0, 0.0])
-            tau_ext = tau_ext.at[k0:k0 + npulse].set(jv[-1] @ force.astype(model.dt.dtype))
+
+        def stage(what: str) -> None:
+            prog.advance(task)
+            prog.update(task, description=f"neck simulate: {what}")
+
+        simulate_into(tmp, cfg, video=not args.no_video, stage=stage)
         prog.advance(task)
-        prog.update(task, description="neck simulate: integrating")
-        if cfg["reflex"] and sol is not None:
-            import equinox as eqx
-            reflex = C.make_reflex(model, sol.q, sol.act)
-            _, tr = eqx.filter_jit(C.rollout_reflex)(model, state0, reflex, tau_ext)
-        else:
-            _, tr = D.simulate(model, state0, u, tau_ext)
-        q = np.concatenate([np.asarray(state0.q)[None], np.asarray(tr.q)])
-        acts = np.concatenate([np.asarray(state0.act)[None], np.asarray(tr.act)])
-        if not np.all(np.isfinite(q)):
-            raise FacejaxError("simulation diverged (non-finite state): reduce neck.dt")
-        prog.advance(task)
-        prog.update(task, description="neck simulate: writing tables")
-        times = np.concatenate([[0.0], np.asarray(tr.t)])
-        pos, rot = _poses(model, q)
-        quat = matrix_to_quat(rot)
-        with open(tmp / "bodies.csv", "w") as fh:
-            fh.write("time,body,px,py,pz,qw,qx,qy,qz\n")
-            for k in range(len(times)):
-                for b, name in enumerate(model.body_names):
-                    p, qq = pos[k, b], quat[k, b]
-                    fh.write(f"{times[k]:.6f},{name},{p[0]:.9g},{p[1]:.9g},{p[2]:.9g},"
-                             f"{qq[0]:.9g},{qq[1]:.9g},{qq[2]:.9g},{qq[3]:.9g}\n")
-        write_table_csv(tmp / "activations.csv", times, model.muscle_names, acts)
-        prog.advance(task)
-        video = None
-        if not args.no_video:
-            prog.update(task, description="neck simulate: rendering video")
-            video = _write_video(tmp / "neck.mp4", model, q, acts, times,
-                                 cfg["fps"])
-        prog.advance(task)
-        skull0 = pos[0, -1]
-        r0 = rot[0, -1]
-        angle = [math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(r0.T @ r) - 1) / 2))))
-                 for r in rot[:, -1]]
-        summary = {
-            "command": "neck simulate",
-            "config": cfg,
-            "steps": steps,
-            "dt": cfg["dt"],
-            "duration": cfg["duration"],
-            "bodies": list(model.body_names),
-            "nmuscle": model.nmuscle,
-            "skull_final_position_m": [float(v) for v in pos[-1, -1]],
-            "skull_displacement_m": float(np.linalg.norm(pos[-1, -1] - skull0)),
-            "skull_max_rotation_deg": float(max(angle)),
-            "joint_angle_max_rad": float(np.abs(q).max()),
-            "mean_activation": float(acts.mean()),
-            "video": video,
-        }
-        if sol is not None:
-            summary["target_pose_error_deg"] = float(np.degrees(float(sol.pose_error)))
-            summary["target_residual_torque_max_Nm"] = float(np.abs(np.asarray(sol.residual)).max())
-        write_json(tmp / "summary.json", summary)
     print(f"wrote {out}")
     return 0
+
+
+def simulate_into(folder: Path, cfg: dict, video: bool = True, stage=None) -> dict:
+    """Simulate the neck of ``cfg`` (a :func:`load_config` dict) and write ``bodies.csv``,
+    ``activations.csv``, ``neck.mp4`` (with ``video``) and ``summary.json`` into ``folder``
+    (which must exist); returns the summary. ``stage(what)`` is called as each stage starts."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from facejax.atomic import write_json
+    from facejax.neck import control as C
+    from facejax.neck import dynamics as D
+    from facejax.neck.inverse import matrix_to_quat, write_table_csv
+
+    stage = stage or (lambda what: None)
+    folder = Path(folder)
+    model = build_model(cfg)
+    steps = int(round(cfg["duration"] / cfg["dt"]))
+    state0 = D.rest_state(model)
+    tau_ext = jnp.zeros((steps, model.ndof), dtype=model.dt.dtype)
+    sol = None
+    if cfg["target"] is not None:
+        r = C.euler_to_matrix(*[math.radians(v) for v in cfg["target"]])
+        sol = C.tension_control(model, r, cfg["tone"])
+        state0 = D.NeckState(q=sol.q, qd=jnp.zeros_like(sol.q), act=sol.act, t=state0.t)
+        u = jnp.broadcast_to(sol.act, (steps, model.nmuscle))
+    else:
+        u = jnp.full((steps, model.nmuscle), cfg["excitation"], dtype=model.dt.dtype)
+    if cfg["impulse"] != 0.0:
+        k0 = int(round(cfg["impulse_time"] / cfg["dt"]))
+        npulse = max(1, int(round(0.02 / cfg["dt"])))
+        q_at = state0.q
+        _, _, jv, _ = D.body_jacobians(model, q_at)
+        force = jnp.array([cfg["impulse"] / (npulse * cfg["dt"]), 0.0, 0.0])
+        tau_ext = tau_ext.at[k0:k0 + npulse].set(jv[-1] @ force.astype(model.dt.dtype))
+    stage("integrating")
+    if cfg["reflex"] and sol is not None:
+        import equinox as eqx
+        reflex = C.make_reflex(model, sol.q, sol.act)
+        _, tr = eqx.filter_jit(C.rollout_reflex)(model, state0, reflex, tau_ext)
+    else:
+        _, tr = D.simulate(model, state0, u, tau_ext)
+    q = np.concatenate([np.asarray(state0.q)[None], np.asarray(tr.q)])
+    acts = np.concatenate([np.asarray(state0.act)[None], np.asarray(tr.act)])
+    if not np.all(np.isfinite(q)):
+        raise FacejaxError("simulation diverged (non-finite state): reduce neck.dt")
+    stage("writing tables")
+    times = np.concatenate([[0.0], np.asarray(tr.t)])
+    pos, rot = _poses(model, q)
+    quat = matrix_to_quat(rot)
+    with open(folder / "bodies.csv", "w") as fh:
+        fh.write("time,body,px,py,pz,qw,qx,qy,qz\n")
+        for k in range(len(times)):
+            for b, name in enumerate(model.body_names):
+                p, qq = pos[k, b], quat[k, b]
+                fh.write(f"{times[k]:.6f},{name},{p[0]:.9g},{p[1]:.9g},{p[2]:.9g},"
+                         f"{qq[0]:.9g},{qq[1]:.9g},{qq[2]:.9g},{qq[3]:.9g}\n")
+    write_table_csv(folder / "activations.csv", times, model.muscle_names, acts)
+    written = None
+    if video:
+        stage("rendering video")
+        written = _write_video(folder / "neck.mp4", model, q, acts, times, cfg["fps"])
+    skull0 = pos[0, -1]
+    r0 = rot[0, -1]
+    angle = [math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(r0.T @ r) - 1) / 2))))
+             for r in rot[:, -1]]
+    summary = {
+        "command": "neck simulate",
+        "config": cfg,
+        "steps": steps,
+        "dt": cfg["dt"],
+        "duration": cfg["duration"],
+        "bodies": list(model.body_names),
+        "nmuscle": model.nmuscle,
+        "skull_final_position_m": [float(v) for v in pos[-1, -1]],
+        "skull_displacement_m": float(np.linalg.norm(pos[-1, -1] - skull0)),
+        "skull_max_rotation_deg": float(max(angle)),
+        "joint_angle_max_rad": float(np.abs(q).max()),
+        "mean_activation": float(acts.mean()),
+        "video": written,
+    }
+    if sol is not None:
+        summary["target_pose_error_deg"] = float(np.degrees(float(sol.pose_error)))
+        summary["target_residual_torque_max_Nm"] = float(np.abs(np.asarray(sol.residual)).max())
+    write_json(folder / "summary.json", summary)
+    return summary
 
 
 def _poses(model, q):
@@ -327,41 +279,62 @@ def _write_video(path: Path, model, q, act, times, fps: int) -> str:
 
 
 def cmd_fit(args) -> int:
-    import numpy as np
-
-    from facejax.atomic import atomic_path, write_json
+    from facejax.atomic import atomic_path
     from facejax.neck import inverse as I
 
     cfg = load_config(args.config)
-    poses = I.load_head_pose(args.poses, fps=args.fps, reference=args.pose_reference)
-    times, rot = poses.times, poses.rotations
-    model = build_model(cfg)
-    I.frame_steps(model, times)
     out = Path(args.out)
-    with _progress() as prog, atomic_path(out) as tmp:
-        tmp.mkdir(parents=True)
+    with _progress() as prog:
         task = prog.add_task("neck fit: static optimisation", total=3)
-        static = I.static_inverse(model, times, rot, cfg["tone"])
-        prog.advance(task)
-        if args.static_only or not cfg["dynamic"]:
-            res = I.InverseResult(static=static, excitation=static.act, act=static.act,
-                                  force=static.force, sim_pose_error=static.pose_error,
-                                  q=static.q)
-        else:
-            prog.update(task, description="neck fit: dynamic refinement")
-            res = I.dynamic_inverse(model, times, rot, static, cfg["maxiter"])
-        prog.advance(task)
-        summary = I.write_outputs(tmp, model, times, res)
-        summary = {"command": "neck fit", "poses": str(args.poses), "poses_format": poses.source,
-                   "missing_pose_frames": list(poses.missing), "config": cfg,
-                   "dynamic": not (args.static_only or not cfg["dynamic"]), **summary}
-        write_json(tmp / "summary.json", summary)
-        prog.advance(task)
+
+        def stage(what: str) -> None:
+            prog.advance(task)
+            prog.update(task, description=f"neck fit: {what}")
+
+        poses = I.load_head_pose(args.poses, fps=args.fps, reference=args.pose_reference)
+        with atomic_path(out) as tmp:
+            tmp.mkdir(parents=True)
+            summary = fit_into(tmp, cfg, poses, static_only=args.static_only, stage=stage,
+                               source=args.poses)
+            prog.advance(task)
     n_bad = len(summary["unreachable_frames"])
     print(f"wrote {out}: pose RMSE {summary['sim_pose_rmse_deg']:.3f} deg, "
           f"{n_bad} unreachable frame(s)")
-    del np
     return 0
+
+
+def fit_into(folder: Path, cfg: dict, poses, static_only: bool = False, stage=None,
+             source=None) -> dict:
+    """Fit the 72 activations to ``poses`` (a :func:`facejax.neck.inverse.load_head_pose`
+    result, or a CSV path read with its defaults) with the neck of ``cfg`` and write the fit's
+    tables and ``summary.json`` into ``folder`` (which must exist); returns the summary.
+    ``source`` names the poses file in the summary."""
+    from facejax.atomic import write_json
+    from facejax.neck import inverse as I
+
+    stage = stage or (lambda what: None)
+    if isinstance(poses, str | Path):
+        source = poses if source is None else source
+        poses = I.load_head_pose(poses)
+    times, rot = poses.times, poses.rotations
+    model = build_model(cfg)
+    I.frame_steps(model, times)
+    static = I.static_inverse(model, times, rot, cfg["tone"])
+    dynamic = not static_only and cfg["dynamic"]
+    if not dynamic:
+        res = I.InverseResult(static=static, excitation=static.act, act=static.act,
+                              force=static.force, sim_pose_error=static.pose_error,
+                              q=static.q)
+    else:
+        stage("dynamic refinement")
+        res = I.dynamic_inverse(model, times, rot, static, cfg["maxiter"])
+    summary = I.write_outputs(Path(folder), model, times, res)
+    summary = {"command": "neck fit", "poses": None if source is None else str(source),
+               "poses_format": poses.source,
+               "missing_pose_frames": list(poses.missing), "config": cfg,
+               "dynamic": dynamic, **summary}
+    write_json(Path(folder) / "summary.json", summary)
+    return summary
 
 
 def _argparse_check() -> argparse.ArgumentParser:  # pragma: no cover - for ad-hoc use
