@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "facejax.neck.cli",
     "facejax.commands.track",
     "facejax.commands.config",
+    "facejax.commands.run",
 )
 
 

@@ -1,0 +1,60 @@
+"""``facejax run``: run the experiment a config describes and write its results folder.
+
+  facejax run CONFIG [--out DIR] [--set KEY=VALUE ...] [--force]
+
+CONFIG is a facejax config (TOML, YAML or JSON; :mod:`facejax.config`); ``experiment.command``
+picks the kind (simulate, synth, track, neck_simulate, neck_fit; fit, train and compare come
+with their issues). ``--set`` overrides keys (``--set video.fps=15``, repeatable). ``--out``
+defaults to ``output.dir``, else ``results/<CONFIG name>``. A ``[sweep]`` table runs one
+sub-folder per point and writes ``summary.csv``; a killed sweep started again resumes. The
+folder layout: :mod:`facejax.experiments`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "run", help="run the experiment of a config file (and its sweep) into a results folder",
+        description="Run the experiment kind named by experiment.command in CONFIG and write "
+                    "config.toml, config.json, environment.json, metrics.json and the kind's "
+                    "files into --out; a [sweep] table runs one sub-folder per point and "
+                    "writes summary.csv (a killed sweep resumes where it stopped).")
+    p.add_argument("config", metavar="CONFIG", help="a .toml, .yaml/.yml or .json config")
+    p.add_argument("--out", metavar="DIR",
+                   help="results folder (default: output.dir, else results/<CONFIG name>)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a key, e.g. --set video.fps=15 (repeatable; the value is read "
+                        "as TOML, 'none' unsets a key)")
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it is not a facejax results folder")
+    p.set_defaults(handler=cmd_run)
+
+
+def cmd_run(args) -> int:
+    from rich.console import Console
+
+    from facejax import experiments as X
+    from facejax.commands.common import progress
+    from facejax.config import load_config, parse_override
+
+    overrides = dict(parse_override(text) for text in args.set)
+    cfg = load_config(args.config, overrides, overrides_source=f"{args.config} --set")
+    source = str(args.config)
+    if cfg.sweep.axes:
+        for c in X.sweep_configs(cfg, source):
+            X.kind_of(c, source)
+    else:
+        X.kind_of(cfg, source)
+    out = Path(args.out or cfg.output.dir or Path("results") / Path(args.config).stem)
+    console = Console(stderr=True)
+    with progress(console) as prog:
+        result = X.run(cfg, out, force=args.force or cfg.output.force, progress=prog,
+                       source=source)
+    if cfg.sweep.axes:
+        console.print(f"{result['points']} points ({result['skipped']} finished before); "
+                      f"summary: {out / 'summary.csv'}")
+    print(f"results: {out}")
+    return 0

@@ -1,0 +1,744 @@
+"""Config-driven experiments: what ``facejax run CONFIG --out DIR`` runs and writes.
+
+A config (:mod:`facejax.config`) names its kind in ``experiment.command``; :data:`KINDS` maps
+each name to a function ``kind(cfg, out_dir, progress) -> metrics`` that writes its files
+(plots, videos, tables) into ``out_dir`` (an existing, empty temporary folder) and returns a
+JSON-able dict of deterministic figures: the same config and seed give the same metrics on
+CPU. Wall times go under the metrics' ``"timings_s"`` key, which the runner moves into
+``timings.json``. ``progress`` is a rich ``Progress`` (or :class:`NullProgress`): kinds add
+their own tasks to it. Other issues register their kinds with :func:`register_kind` (``fit``,
+``train``, ``compare``); until then those names are a one-line error.
+
+A results folder (built under a temporary name beside ``--out`` and renamed onto it when
+complete, so it appears whole or not at all)::
+
+  config.toml        the resolved config (facejax.config.dump_toml): `facejax run` reruns it
+  config.json        the same as JSON (facejax.config.config_to_dict; load_config reads it)
+  environment.json   package versions, python, platform, jax backend and devices, git commit
+  metrics.json       the kind's metrics
+  timings.json       wall times, s (not reproducible, so kept out of metrics.json)
+  ...                the kind's files (see each kind's docstring)
+
+A config with a ``[sweep]`` table runs one point folder per point (``000_fps-15_level-0``:
+index and values, filesystem-safe) with the files above except ``environment.json`` (written
+once at the top), and writes ``summary.csv`` (one row per finished point: the folder, the
+swept values, the flattened metrics) and ``points.json``. Each point is built under a hidden
+temporary name and renamed into place with its ``metrics.json``; the whole sweep is built in
+``.NAME.sweep-part`` beside ``--out`` and renamed onto it at the end. A run that is killed and
+started again with the same config resumes there: finished points are skipped, half-built ones
+are removed and rebuilt.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import re
+import shutil
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from facejax.commands.common import NullProgress
+from facejax.config import Config, apply_overrides, config_to_dict, dump_toml
+from facejax.errors import FacejaxError
+
+Kind = Callable[[Config, Path, Any], dict]
+
+KINDS: dict[str, Kind] = {}
+# Kinds other issues register: the name, and who provides it (for the error until they do).
+PLANNED = {"fit": "inverse fitting (facejax.fit)", "train": "the transducer (facejax.transducer)",
+           "compare": "the transducer (facejax.transducer)"}
+SWEEP_SUFFIX = ".sweep-part"
+
+
+def register_kind(name: str, fn: Kind | None = None):
+    """Register ``fn`` as the experiment kind ``name`` (also usable as a decorator)."""
+    def add(f: Kind) -> Kind:
+        KINDS[name] = f
+        return f
+
+    return add if fn is None else add(fn)
+
+
+# ----------------------------------------------------------------------------- environment
+
+
+def git_commit(path: str | os.PathLike | None = None) -> dict | None:
+    """``{"commit", "dirty"}`` of the git checkout holding ``path`` (default: this package),
+    or None when it is not in one (an installed wheel) or git is missing."""
+    import subprocess
+
+    where = Path(path) if path is not None else Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"],
+                                capture_output=True, text=True, timeout=10)
+        if commit.returncode != 0:
+            return None
+        status = subprocess.run(["git", "-C", str(where), "status", "--porcelain",
+                                 "--untracked-files=no"], capture_output=True, text=True,
+                                timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit.stdout.strip(), "dirty": bool(status.stdout.strip())}
+
+
+def environment() -> dict:
+    """What ran: package versions, python, platform, jax backend and devices, git commit."""
+    import datetime
+    import platform
+    import sys
+
+    import jax
+
+    from facejax.commands.common import versions
+
+    env = {"versions": versions(), "python": sys.version.split()[0],
+           "platform": platform.platform(), "machine": platform.machine(),
+           "jax_backend": jax.default_backend(),
+           "devices": [f"{d.platform}:{d.id} {d.device_kind}" for d in jax.devices()],
+           "device_count": jax.device_count(), "process_count": jax.process_count(),
+           "x64": bool(jax.config.jax_enable_x64),
+           "xla_flags": os.environ.get("XLA_FLAGS", ""), "git": git_commit(),
+           "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+    for name in ("optax", "optimistix", "lineax", "scipy", "matplotlib", "mujoco"):
+        env["versions"].setdefault(name, _package_version(name))
+    try:
+        import cv2
+
+        env["versions"]["opencv"] = cv2.__version__
+    except ImportError:
+        env["versions"]["opencv"] = None
+    return env
+
+
+def _package_version(name: str) -> str | None:
+    from importlib import metadata
+
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+# ----------------------------------------------------------------------------- running
+
+
+def kind_of(cfg: Config, source: str = "config") -> Kind:
+    """The registered function of ``cfg.experiment.command`` (a one-line error otherwise)."""
+    name = cfg.experiment.command
+    if name is None:
+        raise FacejaxError(f"{source}: experiment.command: expected what to run ("
+                           f"{', '.join(sorted(set(KINDS) | set(PLANNED)))}), got none")
+    if name not in KINDS:
+        who = PLANNED.get(name)
+        later = f"; it comes with {who}" if who else ""
+        raise FacejaxError(f"{source}: experiment.command: the kind {name!r} is not available "
+                           f"yet{later}")
+    return KINDS[name]
+
+
+def _jsonable(obj):
+    import numpy as np
+
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _write_config(folder: Path, cfg: Config) -> None:
+    from facejax.atomic import write_json, write_text
+
+    write_text(folder / "config.toml", dump_toml(cfg))
+    write_json(folder / "config.json", config_to_dict(cfg))
+
+
+def run_one(cfg: Config, folder: Path, progress=None, source: str = "config") -> dict:
+    """Run the kind of ``cfg`` (no sweep) into the existing, empty ``folder``: the kind's files,
+    then config.toml/.json, metrics.json, timings.json. Returns the metrics."""
+    from facejax.atomic import write_json
+
+    kind = kind_of(cfg, source)
+    t0 = time.perf_counter()
+    metrics = dict(kind(cfg, folder, progress or NullProgress()) or {})
+    timings = dict(metrics.pop("timings_s", {}) or {})
+    timings["total_s"] = time.perf_counter() - t0
+    _write_config(folder, cfg)  # after the kind, whose own config files it replaces
+    write_json(folder / "timings.json", _jsonable({k: round(float(v), 4)
+                                                   for k, v in timings.items()}))
+    metrics = _jsonable(metrics)
+    write_json(folder / "metrics.json", metrics)
+    return metrics
+
+
+def run(cfg: Config, out: str | os.PathLike, force: bool = False, progress=None,
+        source: str = "config") -> dict:
+    """Run ``cfg`` into the results folder ``out`` (a sweep when ``cfg.sweep`` has axes).
+
+    Returns the metrics (a sweep: ``{"points": n, "summary": [rows]}``). An existing ``out`` is
+    replaced only when empty or an earlier facejax results folder, unless ``force``.
+    """
+    from facejax.atomic import atomic_path, write_json
+    from facejax.commands.common import check_out
+
+    out = Path(out)
+    if cfg.sweep.axes:
+        return run_sweep(cfg, out, force, progress, source)
+    kind_of(cfg, source)
+    check_out(out, force)
+    with atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        write_json(tmp / "environment.json", environment())
+        return run_one(cfg, tmp, progress, source)
+
+
+# ----------------------------------------------------------------------------- sweeps
+
+
+def _value_text(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, tuple | list):
+        return "_".join(_value_text(x) for x in v) or "empty"
+    if isinstance(v, str) and ("/" in v or os.sep in v):
+        v = Path(v).stem or v
+    return str(v)
+
+
+def _safe(text: str, limit: int = 40) -> str:
+    s = re.sub(r"[^A-Za-z0-9.+-]+", "_", text).strip("._") or "x"
+    return s[:limit]
+
+
+def point_names(cfg: Config) -> list[str]:
+    """The folder name of every sweep point: zero-padded index, then ``key-value`` per axis
+    (the key's last part unless two axes share it), filesystem-safe."""
+    keys = [k for k, _ in cfg.sweep.axes]
+    last = [k.rsplit(".", 1)[1] for k in keys]
+    short = {k: (s if last.count(s) == 1 else k.replace(".", "-")) for k, s in
+             zip(keys, last, strict=True)}
+    points = cfg.sweep.points()
+    width = max(3, len(str(len(points) - 1)))
+    return [f"{i:0{width}d}_" + "_".join(f"{_safe(short[k])}-{_safe(_value_text(v))}"
+                                         for k, v in p.items())
+            for i, p in enumerate(points)]
+
+
+def sweep_configs(cfg: Config, source: str = "config") -> list[Config]:
+    """The config of every point: the base without its sweep, with the point's values set
+    (each validated as a whole; errors name the point)."""
+    base = dataclasses.replace(cfg, sweep=type(cfg.sweep)())
+    return [apply_overrides(base, point, f"{source} [sweep point {i}]")
+            for i, point in enumerate(cfg.sweep.points())]
+
+
+def _flat(d: Mapping, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flat(v, key + "."))
+        elif isinstance(v, list | tuple):
+            out[key] = json.dumps(v)
+        else:
+            out[key] = v
+    return out
+
+
+def _summary_csv(rows: list[dict]) -> str:
+    cols: list[str] = []
+    for r in rows:
+        cols += [c for c in r if c not in cols]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({c: "" if r.get(c) is None else r.get(c) for c in cols})
+    return buf.getvalue()
+
+
+def _finished(folder: Path) -> dict | None:
+    try:
+        return json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def run_sweep(cfg: Config, out: Path, force: bool = False, progress=None,
+              source: str = "config") -> dict:
+    """Run every point of ``cfg.sweep`` (see the module docstring); resumes a killed run."""
+    from facejax.atomic import atomic_path, write_json, write_text
+    from facejax.commands.common import check_out
+
+    configs = sweep_configs(cfg, source)
+    for c in configs:
+        kind_of(c, source)
+    names = point_names(cfg)
+    points = cfg.sweep.points()
+    out = Path(out)
+    check_out(out, force)
+    work = out.parent / f".{out.name}{SWEEP_SUFFIX}"
+    resumed = False
+    if work.is_dir():
+        try:
+            resumed = json.loads((work / "config.json").read_text()) == _jsonable(
+                config_to_dict(cfg))
+        except (OSError, ValueError):
+            resumed = False
+        if not resumed:
+            shutil.rmtree(work)
+    if not resumed:
+        work.mkdir(parents=True)
+        write_json(work / "environment.json", environment())
+        _write_config(work, cfg)  # marks the folder: a restart compares against it
+    for stale in work.glob(".*.part*"):  # half-built points of a killed run
+        shutil.rmtree(stale, ignore_errors=True) if stale.is_dir() else stale.unlink()
+    rows, skipped = [], 0
+    progress = progress or NullProgress()
+    task = progress.add_task(f"sweep: {len(points)} points", total=len(points))
+    for name, point, pcfg in zip(names, points, configs, strict=True):
+        folder = work / name
+        metrics = _finished(folder) if folder.is_dir() else None
+        if metrics is None:
+            if folder.exists():
+                shutil.rmtree(folder)
+            progress.update(task, description=f"sweep: {name}")
+            try:
+                with atomic_path(folder) as tmp:
+                    tmp.mkdir()
+                    metrics = run_one(pcfg, tmp, progress, f"{source} [{name}]")
+            except FacejaxError as err:
+                raise FacejaxError(f"sweep point {name}: {err}") from None
+        else:
+            skipped += 1
+        rows.append({"point": name, **{k: (json.dumps(list(v)) if isinstance(v, tuple) else v)
+                                       for k, v in point.items()}, **_flat(metrics)})
+        write_text(work / "summary.csv", _summary_csv(rows))
+        progress.advance(task)
+    write_json(work / "points.json", {"mode": cfg.sweep.mode, "points": [
+        {"name": n, "values": _jsonable(p)} for n, p in zip(names, points, strict=True)],
+        "skipped_finished": skipped})
+    progress.update(task, description=f"sweep: {len(points)} points")
+    with atomic_path(out) as tmp:
+        os.replace(work, tmp)
+    return {"points": len(points), "skipped": skipped, "summary": rows}
+
+
+# ----------------------------------------------------------------------------- kinds
+
+
+def _path(key: str, value: str | None, what: str, kind: str) -> Path:
+    if value is None:
+        raise FacejaxError(f"{key}: expected {what} for the {kind} kind, got none")
+    p = Path(value)
+    if not p.exists():
+        raise FacejaxError(f"{key}: {value}: no such file (relative paths are read from the "
+                           "working directory)")
+    return p
+
+
+def _timeline(cfg: Config, kind: str):
+    from facejax.expressions import expression_timeline, load_timeline
+
+    e = cfg.experiment
+    if e.expression is not None:
+        return expression_timeline(e.expression, 1.0, cfg.video.duration)
+    if e.timeline is None:
+        raise FacejaxError(f"experiment.expression: expected an expression or "
+                           f"experiment.timeline for the {kind} kind, got none")
+    return load_timeline(_path("experiment.timeline", e.timeline, "a timeline file", kind))
+
+
+def build_face(cfg: Config):
+    """The face, lattice and model of ``cfg`` (face, tissue and muscles sections): a
+    :class:`facejax.commands.face.Built`."""
+    import numpy as np
+
+    from facejax.commands.face import Built, face_spec, load_spec
+    from facejax.face import build_face_model
+    from facejax.integrate import stable_time_step
+    from facejax.tissue.lattice import build_lattice
+
+    f = cfg.face
+    spec = face_spec(_Args(**f.spec()))
+    if cfg.integrator.dtype == "float64":
+        import jax
+
+        if not jax.config.jax_enable_x64:
+            raise FacejaxError("integrator.dtype: expected float32 unless JAX_ENABLE_X64=1 is "
+                               "set, got 'float64'")
+    dtype = np.float64 if cfg.integrator.dtype == "float64" else np.float32
+    times = {}
+    t = time.perf_counter()
+    face = load_spec(spec)
+    times["face_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    params = cfg.tissue.params()
+    lattice = build_lattice(face, params)
+    m = cfg.muscles
+    model = build_face_model(face, params, lattice=lattice, dtype=dtype,
+                             fmax_scale=m.fmax_scale, tau_activation=(m.tau_act, m.tau_deact))
+    times["lattice_model_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    dt = float(stable_time_step(model))
+    times["stable_dt_s"] = time.perf_counter() - t
+    return Built(face, params, lattice, model, dt, times), spec
+
+
+@dataclasses.dataclass
+class _Args:
+    """The face options of the face commands (``facejax.commands.face.face_spec`` reads them)."""
+
+    level: int | None = None
+    mesh: str | None = None
+    landmarks: str | None = None
+    units: str | None = None
+
+
+def _rollout(b, tl, cfg: Config, progress, kind: str):
+    from facejax.simulation import rollout_timeline
+
+    fps, duration = cfg.video.fps, cfg.video.duration
+    nframe = int(round(duration * fps))
+    task = progress.add_task(f"{kind}: rollout ({cfg.integrator.kind}), {nframe} frames",
+                             total=nframe)
+    try:
+        return rollout_timeline(b.model, tl, fps, duration, cfg.integrator.kind,
+                                on_chunk=lambda n: progress.advance(task, n))
+    except (RuntimeError, ValueError) as err:
+        from facejax.commands.common import diverged
+
+        raise diverged(err) from None
+
+
+def _clip_metrics(b, clip, fps: float) -> dict:
+    from facejax.commands.simulate import clip_summary
+
+    s = clip_summary(b, clip, fps, "", {})
+    fig = s.pop("model")
+    for k in ("realtime_factor", "timings_s", "integrator"):
+        s.pop(k, None)
+    s["model"] = {k: fig[k] for k in ("face", "level", "surface_vertices", "nodes", "springs",
+                                      "elements", "total_mass_kg") if k in fig}
+    return s
+
+
+def _plot_clip(path: Path, clip, model, title: str, dpi: int) -> None:
+    """Skin displacement (max, mean) and the muscle activations over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    d = np.linalg.norm(clip.skin - clip.skin[0], axis=2) * 1e3
+    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, layout="constrained")
+    a.plot(clip.times, d.max(1), label="max")
+    a.plot(clip.times, d.mean(1), label="mean")
+    a.set_ylabel("skin displacement (mm)")
+    a.legend()
+    a.grid(alpha=0.3)
+    a.set_title(title, fontsize=10)
+    act = np.asarray(clip.activation)
+    top = np.argsort(act.max(0))[::-1][:8]
+    for j in top:
+        if act[:, j].max() > 1e-3:
+            b.plot(clip.times, act[:, j], label=model.muscles.names[j])
+    b.set_xlabel("time (s)")
+    b.set_ylabel("muscle activation")
+    b.set_ylim(-0.02, 1.02)
+    b.grid(alpha=0.3)
+    if b.lines:
+        b.legend(fontsize=7, ncol=2)
+    fig.savefig(path, dpi=dpi, facecolor="white")
+    plt.close(fig)
+
+
+def _sheet_frames(tl, times, most: int = 8) -> list[int]:
+    """Contact-sheet frames: the first, then each keyframed pose (mid-hold when a keyframe is
+    held), else evenly spaced."""
+    import numpy as np
+
+    times = np.asarray(times)
+    t = [0.0]
+    vals, kt = np.asarray(tl.values), np.asarray(tl.times)
+    for i in range(len(kt)):
+        if not np.abs(vals[i]).max() > 0:
+            continue
+        if i + 1 < len(kt) and np.allclose(vals[i + 1], vals[i]):
+            t.append(0.5 * (kt[i] + kt[i + 1]))
+        elif i == 0 or not np.allclose(vals[i - 1], vals[i]):
+            t.append(kt[i] if i + 1 < len(kt) else max(kt[i], times[-1]))
+    idx = sorted({int(np.abs(times - x).argmin()) for x in t if x <= times[-1] + 1e-9})
+    if len(idx) < 3 or len(idx) > most:
+        idx = np.unique(np.linspace(0, len(times) - 1, min(most, len(times))).round()).tolist()
+    return [int(i) for i in idx]
+
+
+@register_kind("simulate")
+def kind_simulate(cfg: Config, out: Path, progress) -> dict:
+    """Roll the face out under ``experiment.expression`` or ``experiment.timeline`` for
+    ``video.duration`` s at ``video.fps`` (the timeline file's own fps and duration are not
+    used) with ``integrator.kind``, on the face/tissue/muscles of the config. Files (as
+    ``facejax simulate``): activations.csv, muscle_activation.csv, landmarks3d.csv,
+    summary.json; with ``output.video`` video.mp4, contact_sheet.png, face_final.obj/.glb
+    (``camera.width`` pixels square); with ``output.plots`` displacement.png."""
+    from facejax.atomic import write_json
+    from facejax.commands.simulate import clip_summary, write_clip_media, write_clip_tables
+
+    tl = _timeline(cfg, "simulate")
+    size = cfg.camera.width
+    if cfg.output.video and cfg.camera.height != size:
+        raise FacejaxError(f"camera.height: expected camera.width ({size}) for the simulate "
+                           f"kind (square frames), got {cfg.camera.height}")
+    if cfg.output.video and not 64 <= size <= 2048:
+        raise FacejaxError(f"camera.width: expected 64-2048 pixels for the simulate kind, got "
+                           f"{size}")
+    timings = {}
+    task = progress.add_task("simulate: building face, lattice, muscles", total=1)
+    b, spec = build_face(cfg)
+    timings["build_s"] = sum(b.times.values())
+    progress.advance(task)
+    t = time.perf_counter()
+    clip = _rollout(b, tl, cfg, progress, "simulate")
+    timings["rollout_s"] = time.perf_counter() - t
+    fps = cfg.video.fps
+    t = time.perf_counter()
+    if cfg.output.video:
+        task = progress.add_task("simulate: rendering", total=len(clip.times))
+        pick = _sheet_frames(tl, clip.times)
+        write_clip_media(out, b.face, clip, fps, size, lambda: progress.advance(task),
+                         title=tl.source, sheet_frames=pick,
+                         sheet_labels=[f"frame {i}  t = {clip.times[i]:.2f} s" for i in pick])
+    write_clip_tables(out, b.model, b.face, clip)
+    if cfg.output.plots:
+        _plot_clip(out / "displacement.png", clip, b.model, f"simulate: {tl.source}",
+                   cfg.output.dpi)
+    timings["write_s"] = time.perf_counter() - t
+    write_json(out / "summary.json", _jsonable(clip_summary(b, clip, fps, cfg.integrator.kind,
+                                                            timings)))
+    return {**_clip_metrics(b, clip, fps), "timeline": tl.source, "face_spec": spec,
+            "timings_s": timings}
+
+
+@register_kind("synth")
+def kind_synth(cfg: Config, out: Path, progress) -> dict:
+    """A synthetic clip with its ground truth, as ``facejax synth``: the timeline (or
+    expression) of ``experiment``, ``camera.width`` x ``camera.height`` frames at
+    ``video.fps`` for ``video.duration`` s, head motion ``video.head_motion`` of amplitude
+    ``video.head_rotation_deg`` (random: translations up to ``video.head_translation_m``),
+    image noise ``video.noise_sigma``, seed ``experiment.seed``. Files: video.mp4,
+    camera.json, clip.json, face_neutral.ply, truth/, contact_sheet.png, summary.json."""
+    from facejax.commands import synth as S
+
+    tl = _timeline(cfg, "synth")
+    v = cfg.video
+    w, h = cfg.camera.width, cfg.camera.height
+    if not (64 <= w <= 4096 and 64 <= h <= 4096):
+        raise FacejaxError(f"camera.width, camera.height: expected 64-4096 pixels for the synth "
+                           f"kind, got {w} x {h}")
+    if v.noise_sigma > S.MAX_NOISE:
+        raise FacejaxError(f"video.noise_sigma: expected at most {S.MAX_NOISE} for the synth "
+                           f"kind, got {v.noise_sigma:g}")
+    if v.head_rotation_deg > 60:
+        raise FacejaxError(f"video.head_rotation_deg: expected 0-60 degrees for the synth kind, "
+                           f"got {v.head_rotation_deg:g}")
+    timings = {}
+    task = progress.add_task("synth: building face, lattice, muscles", total=1)
+    b, spec = build_face(cfg)
+    timings["build_s"] = sum(b.times.values())
+    progress.advance(task)
+    t = time.perf_counter()
+    clip = _rollout(b, tl, cfg, progress, "synth")
+    timings["rollout_s"] = time.perf_counter() - t
+    seed = cfg.experiment.seed
+    poses = S.head_motion(v.head_motion, v.head_rotation_deg, clip.times, seed, v.duration)
+    if v.head_motion == "random" and v.head_translation_m > 0 and v.head_rotation_deg > 0:
+        poses[:, 3:] *= v.head_translation_m / (0.004 * v.head_rotation_deg / 15.0)
+    task = progress.add_task("synth: rendering", total=len(clip.times))
+    summary = S.write_clip_folder(out, b, clip, spec, v.fps, (w, h), poses, None,
+                                  v.noise_sigma, seed, False,
+                                  tick=lambda: progress.advance(task))
+    timings.update(summary.pop("timings_s", {}))
+    metrics = _clip_metrics(b, clip, v.fps)
+    for k in ("size", "noise", "seed", "points", "head_motion", "truth_uv_range_px"):
+        metrics[k] = summary.get(k)
+    metrics["timeline"] = tl.source
+    metrics["timings_s"] = timings
+    return metrics
+
+
+@register_kind("track")
+def kind_track(cfg: Config, out: Path, progress) -> dict:
+    """Track ``experiment.input`` (a video) as ``facejax track``: ``tracking.init`` (auto: the
+    camera.json beside the video, else the Haar box; camera; facemark with
+    ``tracking.landmark_model``; file with ``tracking.landmarks_file``), template window
+    ``tracking.window_size``, ``tracking.extra_points`` skin points (without a clip.json),
+    flow pyramid ``tracking.pyramid_levels``, ``camera.file`` and ``camera.fov_deg`` (nominal
+    camera), the face of ``face``. With a synthetic clip's truth/landmarks2d.csv beside the
+    video, the metrics add the pixel error. Files: features.csv, head_pose.csv, features.json,
+    overlay.mp4, confidence.png."""
+    import argparse
+
+    from facejax.commands import track as TR
+
+    video = _path("experiment.input", cfg.experiment.input, "a video file", "track")
+    t = cfg.tracking
+    if t.window_size < 5 or t.window_size % 2 == 0 or t.window_size > 61:
+        raise FacejaxError(f"tracking.window_size: expected an odd number of pixels in 5-61 "
+                           f"for the track kind, got {t.window_size}")
+    if t.extra_points > 400:
+        raise FacejaxError(f"tracking.extra_points: expected 0-400 for the track kind, got "
+                           f"{t.extra_points}")
+    if t.init == "camera" and cfg.camera.file is None and not (video.parent /
+                                                                "camera.json").is_file():
+        raise FacejaxError("tracking.init: expected camera.file or a camera.json beside "
+                           f"{video} with init = 'camera', got neither")
+    if not 1.0 <= cfg.camera.fov_deg <= 170.0:
+        raise FacejaxError(f"camera.fov_deg: expected 1-170 degrees for the track kind, got "
+                           f"{cfg.camera.fov_deg:g}")
+    f = cfg.face
+    args = argparse.Namespace(
+        video=str(video), out=str(out), force=True, camera=cfg.camera.file, clip=None,
+        landmark_model=t.landmark_model if t.init == "facemark" else None,
+        landmarks=t.landmarks_file if t.init == "file" else None,
+        import_tracks=None, correspondence=None, fov=cfg.camera.fov_deg,
+        level=f.level if f.mesh is None else None, mesh=f.mesh, landmarks_3d=f.landmarks,
+        units=f.units, skin_points=t.extra_points, window=t.window_size)
+    inputs = TR._inputs(args)
+    meta = TR.track_into(out, args, inputs, progress)
+    metrics = {k: v for k, v in meta["summary"].items() if k != "track_fps"}
+    metrics.update(frames=meta["frames"], points=meta["points"], init=meta["init"]["method"])
+    truth = video.parent / "truth" / "landmarks2d.csv"
+    if truth.is_file():
+        metrics["error_px"] = _track_error(out / "features.csv", truth, meta["points"])
+    return {**metrics, "timings_s": meta.get("timings_s", {})}
+
+
+def _track_error(features: Path, truth: Path, npoint: int) -> dict:
+    """Pixel error of tracked points (confidence > 0) against a synthetic clip's truth."""
+    import numpy as np
+
+    from facejax.vision.track import tracking_error
+
+    def table(path, cols):
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        nframe = max(int(r["frame"]) for r in rows) + 1
+        a = np.full((nframe, npoint, len(cols)), np.nan)
+        for r in rows:
+            i = int(r["landmark"])
+            if i < npoint:
+                a[int(r["frame"]), i] = [float(r[c]) for c in cols]
+        return a
+
+    tr = table(features, ("u", "v", "confidence"))
+    gt = table(truth, ("u", "v"))
+    n = min(len(tr), len(gt))
+    return tracking_error(tr[:n, :, :2], gt[:n], tr[:n, :, 2] > 0)
+
+
+def _neck_metrics(summary: dict, keys) -> dict:
+    return {k: summary[k] for k in keys if k in summary}
+
+
+@register_kind("neck_simulate")
+def kind_neck_simulate(cfg: Config, out: Path, progress) -> dict:
+    """Simulate the neck of ``[neck]`` as ``facejax neck simulate``. Files: bodies.csv,
+    activations.csv, summary.json; with ``output.video`` neck.mp4; with ``output.plots``
+    skull.png (skull rotation and mean activation over time)."""
+    from facejax.neck.cli import simulate_into
+
+    neck = cfg.neck.as_dict()
+    task = progress.add_task("neck simulate", total=3 + cfg.output.video)
+    t = time.perf_counter()
+    summary = simulate_into(out, neck, video=cfg.output.video,
+                            stage=lambda what: progress.advance(task))
+    progress.update(task, completed=3 + cfg.output.video)
+    elapsed = time.perf_counter() - t
+    if cfg.output.plots:
+        _plot_neck(out, cfg.output.dpi)
+    return {**_neck_metrics(summary, (
+        "steps", "dt", "duration", "nmuscle", "skull_final_position_m", "skull_displacement_m",
+        "skull_max_rotation_deg", "joint_angle_max_rad", "mean_activation",
+        "target_pose_error_deg", "target_residual_torque_max_Nm")),
+        "timings_s": {"neck_simulate_s": elapsed}}
+
+
+def _plot_neck(out: Path, dpi: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from facejax.neck.inverse import quat_to_matrix
+
+    with open(out / "bodies.csv", newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["body"] == "skull"]
+    t = np.array([float(r["time"]) for r in rows])
+    q = np.array([[float(r[k]) for k in ("qw", "qx", "qy", "qz")] for r in rows])
+    rot = quat_to_matrix(q)
+    rel = np.einsum("ji,tjk->tik", rot[0], rot)
+    ang = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    with open(out / "activations.csv", newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader)
+        act = np.array([[float(x) for x in r] for r in reader])
+    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True, layout="constrained")
+    a.plot(t, ang)
+    a.set_ylabel("skull rotation from t = 0 (deg)")
+    a.grid(alpha=0.3)
+    a.set_title("neck: skull motion and muscle activation", fontsize=10)
+    ti = header.index("time") if "time" in header else 0
+    acts = np.delete(act, ti, axis=1)
+    b.plot(act[:, ti], acts.mean(1), label="mean")
+    b.plot(act[:, ti], acts.max(1), label="max")
+    b.set_xlabel("time (s)")
+    b.set_ylabel("activation")
+    b.grid(alpha=0.3)
+    b.legend()
+    fig.savefig(out / "skull.png", dpi=dpi, facecolor="white")
+    plt.close(fig)
+
+
+@register_kind("neck_fit")
+def kind_neck_fit(cfg: Config, out: Path, progress) -> dict:
+    """Fit the 72 neck activations to the head poses of ``experiment.input`` (facejax track's
+    head_pose.csv, or time + skull orientation columns) as ``facejax neck fit`` (poses relative
+    to the first frame). Files: activations/excitations/forces CSV and .sto, residuals.csv,
+    summary.json."""
+    from facejax.neck.cli import fit_into
+
+    poses = _path("experiment.input", cfg.experiment.input, "a head-pose CSV", "neck_fit")
+    task = progress.add_task("neck fit: static optimisation", total=2)
+
+    def stage(what: str) -> None:
+        progress.advance(task)
+        progress.update(task, description=f"neck fit: {what}")
+
+    t = time.perf_counter()
+    summary = fit_into(out, cfg.neck.as_dict(), poses, stage=stage, source=poses)
+    progress.update(task, completed=2)
+    return {**_neck_metrics(summary, (
+        "frames", "dynamic", "static_pose_error_deg_max", "static_residual_torque_max_Nm",
+        "sim_pose_rmse_deg", "sim_pose_error_deg_max", "unreachable_frames",
+        "mean_activation", "missing_pose_frames")),
+        "timings_s": {"neck_fit_s": time.perf_counter() - t}}
