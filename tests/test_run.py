@@ -266,3 +266,54 @@ def test_face_kinds_end_to_end(tmp_path):
     assert main(["run", str(trk), "--out", str(tmp_path / "trk")]) == 0
     m = json.loads((tmp_path / "trk" / "metrics.json").read_text())
     assert m["frames"] == 4 and m["error_px"]["mean"] < 2.0, m
+
+
+KILL_SCRIPT = """
+import sys, time
+from pathlib import Path
+from facejax import experiments as X
+from facejax.config import load_config
+
+def kind(cfg, out, progress):
+    (out / "partial.txt").write_text("started")
+    if cfg.video.fps == float(sys.argv[3]):
+        time.sleep(600)  # killed here, half-way through this point
+    return {"fps": cfg.video.fps}
+
+X.register_kind("simulate", kind)
+X.run(load_config(sys.argv[1]), Path(sys.argv[2]))
+"""
+
+
+def test_sweep_resumes_after_sigkill(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = write(tmp_path, "s.toml", '[experiment]\ncommand = "simulate"\n[sweep]\n'
+                                    '"video.fps" = [10, 20, 30]\n')
+    script = write(tmp_path, "k.py", KILL_SCRIPT)
+    out = tmp_path / "out"
+    work = tmp_path / ".out.sweep-part"
+    proc = subprocess.Popen([sys.executable, str(script), str(cfg), str(out), "30"])
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not list(work.glob(".002_fps-30*")):
+            time.sleep(0.2)
+        assert list(work.glob(".002_fps-30*")), "the third point never started"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert not out.exists()
+    assert sorted(p.name for p in work.iterdir() if not p.name.startswith(".")) == [
+        "000_fps-10", "001_fps-20", "config.json", "config.toml", "environment.json",
+        "summary.csv"]
+    r = subprocess.run([sys.executable, str(script), str(cfg), str(out), "-1"], timeout=120)
+    assert r.returncode == 0
+    assert not work.exists()
+    assert [p.name for p in sorted(out.iterdir()) if p.name.startswith(".")] == []
+    rows = list(csv.DictReader(open(out / "summary.csv")))
+    assert [r["fps"] for r in rows] == ["10.0", "20.0", "30.0"]
+    assert json.loads((out / "points.json").read_text())["skipped_finished"] == 2
