@@ -496,7 +496,9 @@ def _sheet_frames(tl, times, most: int = 8) -> list[int]:
 def kind_simulate(cfg: Config, out: Path, progress) -> dict:
     """Roll the face out under ``experiment.expression`` or ``experiment.timeline`` for
     ``video.duration`` s at ``video.fps`` (the timeline file's own fps and duration are not
-    used) with ``integrator.kind``, on the face/tissue/muscles of the config. Files (as
+    used) with ``integrator.kind`` (the rollout's own Newton/CG settings; ``integrator.dtype``),
+    on the face, tissue and muscles (``fmax_scale``, ``tau_act``, ``tau_deact``) of the config.
+    Files (as
     ``facejax simulate``): activations.csv, muscle_activation.csv, landmarks3d.csv,
     summary.json; with ``output.video`` video.mp4, contact_sheet.png, face_final.obj/.glb
     (``camera.width`` pixels square); with ``output.plots`` displacement.png."""
@@ -591,10 +593,11 @@ def kind_track(cfg: Config, out: Path, progress) -> dict:
     camera.json beside the video, else the Haar box; camera; facemark with
     ``tracking.landmark_model``; file with ``tracking.landmarks_file``), template window
     ``tracking.window_size``, ``tracking.extra_points`` skin points (without a clip.json),
-    flow pyramid ``tracking.pyramid_levels``, ``camera.file`` and ``camera.fov_deg`` (nominal
-    camera), the face of ``face``. With a synthetic clip's truth/landmarks2d.csv beside the
-    video, the metrics add the pixel error. Files: features.csv, head_pose.csv, features.json,
-    overlay.mp4, confidence.png."""
+    ``camera.file`` and ``camera.fov_deg`` (nominal camera), the face of ``face``; the other
+    tracking keys (LK iterations, thresholds) are not read yet, the tracker's own defaults
+    apply. With a synthetic clip's truth/landmarks2d.csv beside the video, the metrics add the
+    pixel error. Files: features.csv, head_pose.csv, features.json, overlay.mp4,
+    confidence.png."""
     import argparse
 
     from facejax.commands import track as TR
