@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "facejax.commands.synth",
     "facejax.neck.cli",
     "facejax.commands.track",
+    "facejax.commands.fit",
     "facejax.commands.config",
     "facejax.commands.run",
 )

@@ -47,15 +47,19 @@ from facejax.integrate import EquilibriumSolver, backtrack, equilibrium
 from facejax.tissue import forces as tf
 
 BASIS_VERSION = 1
+_FIELDS = ("origin", "basis", "singular", "stiffness_inv")
 
 
 class ReducedBasis(eqx.Module):
     """origin (nfree, 3) m: the neutral face; basis (nfree, 3, r): orthonormal displacement
-    modes (‖Φ q‖ = ‖q‖, so q is in metres); singular (r,) the snapshot singular values kept."""
+    modes (‖Φ q‖ = ‖q‖, so q is in metres); singular (r,): the snapshot singular values kept;
+    stiffness_inv (r, r) m/N: inverse of the reduced Hessian at the neutral face (the Newton
+    matrix of the chord iterations and the preconditioner of the tangent solves)."""
 
     origin: jax.Array
     basis: jax.Array
     singular: jax.Array
+    stiffness_inv: jax.Array
 
     @property
     def rank(self) -> int:
@@ -92,11 +96,18 @@ def reduced_energy(q: jax.Array, args) -> jax.Array:
 
 
 class ReducedSolver(eqx.Module):
-    """Dense Newton on the reduced energy: at most ``newton_steps`` updates, stopping when an
-    update is below ``tol`` metres."""
+    """Chord Newton on the reduced energy (the neutral Hessian, back-tracked on the energy): at
+    most ``newton_steps`` updates, stopping when an update is below ``tol`` metres; tangents
+    solve with the Hessian at the solution by CG (``cg_steps``, relative ``cg_rtol``)
+    preconditioned by the neutral Hessian."""
 
-    newton_steps: int = 12
-    tol: float = 1e-8
+    # Measured on level 0 (happiness 0.7 from neutral): 30 chord steps at 0.1 µm left the
+    # energy unconverged enough that finite differences of the fit's cost disagreed with its
+    # gradient by up to 70 %; 100 steps at 1 nm and 30 CG steps agree to float32 noise.
+    newton_steps: int = 100
+    tol: float = 1e-9
+    cg_steps: int = 30
+    cg_rtol: float = 1e-5
 
 
 def _hessian(q, args):
@@ -105,7 +116,8 @@ def _hessian(q, args):
 
 def _newton_solve(args, q0, solver: ReducedSolver):
     grad = jax.grad(reduced_energy)
-    floor = 16 * jnp.finfo(q0.dtype).eps * jnp.max(jnp.abs(args[1].origin))
+    rb = args[1]
+    floor = 16 * jnp.finfo(q0.dtype).eps * jnp.max(jnp.abs(rb.origin))
     tol = jnp.maximum(solver.tol, floor)
 
     def cond(c):
@@ -114,13 +126,7 @@ def _newton_solve(args, q0, solver: ReducedSolver):
 
     def body(c):
         q, k, _ = c
-        g = grad(q, args)
-        h = _hessian(q, args)
-        # A symmetric positive definite Hessian is expected near a stable state; the small shift
-        # keeps the step defined where a buckling direction makes it indefinite.
-        h = 0.5 * (h + h.T)
-        shift = 1e-9 * jnp.trace(h) / q.shape[0]
-        dq = jnp.linalg.solve(h + shift * jnp.eye(q.shape[0], dtype=q.dtype), g)
+        dq = rb.stiffness_inv @ grad(q, args)
         dq = backtrack(lambda z: reduced_energy(z, args), q, dq)
         return q - dq, k + 1, jnp.max(jnp.abs(dq))
 
@@ -139,14 +145,24 @@ def _root_jvp(solver, primals, tangents):
     q = _root(args, q0, solver)
     grad = jax.grad(reduced_energy)
     _, rhs = jax.jvp(lambda a: grad(q, a), (args,), (tangents[0],))
-    h = _hessian(q, args)
-    h = 0.5 * (h + h.T)
-    return q, -jnp.linalg.solve(h, rhs)
+
+    def hvp(t):
+        return jax.jvp(lambda z: grad(z, args), (q,), (t,))[1]
+
+    kinv = args[1].stiffness_inv
+
+    def solve(mv, b):
+        return jax.scipy.sparse.linalg.cg(mv, b, tol=solver.cg_rtol, atol=0.0,
+                                          maxiter=solver.cg_steps, M=lambda r: kinv @ r)[0]
+
+    # custom_linear_solve makes the solve transposable (reverse mode) and solves, not
+    # differentiates, in the backward pass.
+    return q, jax.lax.custom_linear_solve(hvp, -rhs, solve, symmetric=True)
 
 
 def solve_reduced(model: FaceModel, rb: ReducedBasis, controls: Controls,
                   q0: jax.Array | None = None,
-                  solver: ReducedSolver = ReducedSolver()) -> jax.Array:
+                  solver: ReducedSolver | None = None) -> jax.Array:
     """(r,) reduced coordinates of the static equilibrium under ``controls``.
 
     Differentiable with respect to the model, basis and controls by the implicit function
@@ -154,15 +170,14 @@ def solve_reduced(model: FaceModel, rb: ReducedBasis, controls: Controls,
     neutral face carried with the jaw and lids). Traceable: call it inside your own jit.
     """
     q0 = jnp.zeros(rb.rank, rb.origin.dtype) if q0 is None else q0
+    solver = ReducedSolver() if solver is None else solver
     return _root((model, rb, controls), jax.lax.stop_gradient(q0), solver)
 
 
-def coarse_space(model: FaceModel, rb: ReducedBasis) -> tuple[jax.Array, jax.Array]:
+def coarse_space(rb: ReducedBasis) -> tuple[jax.Array, jax.Array]:
     """``(Φ, (ΦᵀK₀Φ)⁻¹)`` with K₀ the Hessian at the neutral face: the coarse space that
-    :func:`facejax.integrate.equilibrium` adds to its CG preconditioner."""
-    c = Controls.zeros(model)
-    h = _hessian(jnp.zeros(rb.rank, rb.origin.dtype), (model, rb, c))
-    return rb.basis, jnp.linalg.inv(0.5 * (h + h.T))
+    :func:`facejax.integrate.equilibrium` can add to its CG preconditioner."""
+    return rb.basis, rb.stiffness_inv
 
 
 def stationarity(model: FaceModel, rb: ReducedBasis, controls: Controls, q: jax.Array):
@@ -234,9 +249,17 @@ def build_basis(model: FaceModel, max_rank: int = 96, rtol: float = 2e-4,
     d /= np.linalg.norm(d, axis=1, keepdims=True)  # every snapshot counts, big or small
     _, s, vt = np.linalg.svd(d, full_matrices=False)
     r = int(min(max_rank, np.sum(s > rtol * s[0])))
-    basis = vt[:r].T.reshape(model.nfree, 3, r)
-    return ReducedBasis(origin=origin, basis=jnp.asarray(basis, dtype),
-                        singular=jnp.asarray(s[:r], dtype))
+    basis = jnp.asarray(vt[:r].T.reshape(model.nfree, 3, r), dtype)
+    return with_stiffness(model, origin, basis, jnp.asarray(s[:r], dtype))
+
+
+def with_stiffness(model: FaceModel, origin, basis, singular) -> ReducedBasis:
+    """The :class:`ReducedBasis` of ``origin, basis`` with its neutral reduced Hessian's inverse."""
+    rb = ReducedBasis(origin, basis, singular, jnp.zeros((basis.shape[-1],) * 2, basis.dtype))
+    h = np.asarray(jax.jit(_hessian)(jnp.zeros(rb.rank, basis.dtype),
+                                     (model, rb, Controls.zeros(model))), np.float64)
+    return eqx.tree_at(lambda b: b.stiffness_inv, rb,
+                       jnp.asarray(np.linalg.inv(0.5 * (h + h.T)), basis.dtype))
 
 
 def snapshot_count(model: FaceModel) -> int:
@@ -271,8 +294,7 @@ def load_or_build_basis(model: FaceModel, on_snapshot=None, cache: bool = True) 
     if cache and path.exists():
         try:
             with np.load(path) as z:
-                return ReducedBasis(*(jnp.asarray(z[k], dtype)
-                                      for k in ("origin", "basis", "singular")))
+                return ReducedBasis(*(jnp.asarray(z[k], dtype) for k in _FIELDS))
         except (OSError, KeyError, ValueError):
             pass  # a damaged cache file is rebuilt
     rb = build_basis(model, on_snapshot=on_snapshot)
@@ -280,8 +302,7 @@ def load_or_build_basis(model: FaceModel, on_snapshot=None, cache: bool = True) 
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, origin=np.asarray(rb.origin), basis=np.asarray(rb.basis),
-                         singular=np.asarray(rb.singular))
+                np.savez(fh, **{k: np.asarray(getattr(rb, k)) for k in _FIELDS})
     return rb
 
 

@@ -1,0 +1,483 @@
+"""``facejax fit``: muscle activations from video features by gradient optimisation.
+
+``facejax fit INPUT --out DIR [--config FILE] [--mode frame] [--solver NAME] [--level N]
+[--method gradient|transducer|hybrid --transducer DIR] [--retarget-level N]`` where INPUT is a
+video (tracked first with the default tracker, using the ``camera.json`` beside it when there is
+one), a ``facejax track`` results folder, or its ``features.csv``. Writes:
+
+  activations.csv      frame,time,<controls> (the header of `facejax simulate`; gaze is not
+                       observable from skin features and is written as 0)
+  activations_std.csv  frame,time,<controls>: Gauss–Newton standard deviations
+  aus.csv              frame,time,AU1,...: FACS intensities (non-negative least squares)
+  head_pose.csv        frame,rx,ry,rz,tx,ty,tz: the fitted head pose
+  summary.json         per-frame residual (px), convergence flag, iterations, time per frame,
+                       totals; recovered-vs-true errors when the input is a synth clip
+  identifiability.json which controls the features cannot pin down or tell apart
+  activations.png      activation curves with ±2σ bands (the most active controls)
+  residuals.png        reprojection residual and solver iterations per frame
+  resynthesis.mp4      input | resynthesized face | input with tracked (red) and fitted (green)
+                       points; retarget.mp4 with --retarget-level
+  tracking/            the tracker's results when INPUT was a video
+  config.json          what was run (written last)
+
+A frame whose solve did not converge is flagged in summary.json (``converged``) and
+activations.csv keeps it; it is never dropped. The folder is built beside --out and renamed
+onto it when complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from facejax.commands.common import check_out, progress, versions
+from facejax.errors import FacejaxError
+
+DEFAULT_OUT = "results/fit"
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v")
+FIT_LEVEL = 0  # the fit's default face level: the reduced model of level 0 is the fast path
+
+
+def register(subparsers) -> None:
+    from facejax.fit.frame import SOLVERS
+
+    p = subparsers.add_parser(
+        "fit", help="recover muscle activations from a video or tracked features",
+        description="Fit the face's muscle activations, jaw, eyelids and head pose to 2D "
+                    "features by gradient optimisation through the differentiable simulator.")
+    p.add_argument("input", metavar="INPUT",
+                   help="a video, a `facejax track` folder or its features.csv")
+    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+                   help=f"results folder (default {DEFAULT_OUT})")
+    p.add_argument("--config", metavar="FILE", help="a config file (its [fit] section)")
+    p.add_argument("--mode", choices=("frame",), default=None,
+                   help="frame: quasi-static per frame (default)")
+    p.add_argument("--solver", choices=SOLVERS, default=None,
+                   help="optimiser (default: the config's, else lbfgsb)")
+    p.add_argument("--method", choices=("gradient", "transducer", "hybrid"), default=None,
+                   help="gradient (default), transducer (the learned network) or hybrid "
+                        "(network prediction refined by gradient)")
+    p.add_argument("--transducer", metavar="DIR", help="trained transducer folder")
+    p.add_argument("--level", type=int, default=None, metavar="N",
+                   help="Loop level of the generic face used in the fit (default: the "
+                        "tracker's face, else 0)")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N",
+                   help="fit only the first N frames")
+    p.add_argument("--retarget-level", type=int, default=None, metavar="N",
+                   help="also resynthesize the recovered activations on the generic face at "
+                        "level N (retarget.mp4)")
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it is not a facejax results folder")
+    p.set_defaults(handler=cmd_fit)
+
+
+# ----------------------------------------------------------------------------- library
+
+
+def settings_from(args):
+    from facejax.fit.frame import FitSettings
+
+    s = FitSettings()
+    if args.config:
+        from facejax.config import load_config
+
+        cfg = load_config(args.config)
+        s = FitSettings.from_config(cfg.fit)
+    if args.solver:
+        s = FitSettings(**{**s.__dict__, "solver": args.solver})
+    return s
+
+
+def observer_for(face_spec: dict, camera, vertices, prog=None):
+    """(built, Observer): the face's model, its reduced basis (cached) and the camera."""
+    import jax.numpy as jnp
+
+    from facejax.commands.face import build
+    from facejax.fit.observe import Observer
+    from facejax.reduced import load_or_build_basis, snapshot_count
+
+    b = build(face_spec)
+    task = None if prog is None else prog.add_task("reduced basis (cached after the first run)",
+                                                   total=snapshot_count(b.model))
+    rb = load_or_build_basis(b.model, on_snapshot=None if prog is None
+                             else (lambda: prog.advance(task)))
+    if prog is not None:
+        prog.update(task, completed=snapshot_count(b.model))
+    verts = np.asarray(vertices)
+    if verts.max() >= b.face.nvert:
+        raise FacejaxError(f"feature vertex {int(verts.max())} is beyond this face's "
+                           f"{b.face.nvert} vertices (features tracked on another face?)")
+    return b, Observer(b.model, rb, camera, jnp.asarray(verts))
+
+
+def au_intensities(u: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """(AU names, (nframe, nAU) intensities in [0, 1]): bounded non-negative least squares of
+    the fitted controls on the AU → control matrix."""
+    from scipy.optimize import lsq_linear
+
+    from facejax.expressions import ACTION_UNITS, au_controls
+    from facejax.fit.observe import FIT_INDEX
+
+    names = list(ACTION_UNITS)
+    a = np.stack([au_controls({n: 1.0}, clip=False)[FIT_INDEX] for n in names], 1)
+    out = np.stack([lsq_linear(a, row, bounds=(0.0, 1.0)).x for row in u])
+    return names, out
+
+
+def _write_table(path: Path, header: list[str], times, rows) -> None:
+    with open(path, "w") as fh:
+        fh.write("frame,time," + ",".join(header) + "\n")
+        for k, (t, r) in enumerate(zip(times, rows, strict=True)):
+            fh.write(f"{k},{t:.6f}," + ",".join(f"{x:.6g}" for x in r) + "\n")
+
+
+def _plot_activations(path: Path, times, full_u, full_std, dpi=130) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from facejax.controls import CONTROL_NAMES
+
+    top = np.argsort(-full_u.max(0))[:8]
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    for i in top:
+        line, = ax.plot(times, full_u[:, i], label=CONTROL_NAMES[i], lw=1.6)
+        ax.fill_between(times, full_u[:, i] - 2 * full_std[:, i],
+                        full_u[:, i] + 2 * full_std[:, i], color=line.get_color(), alpha=0.18)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("control (activation 0-1; jaw rad)")
+    ax.set_title("recovered controls (the 8 most active), bands ±2σ")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
+def _plot_residuals(path: Path, times, fit, dpi=130) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 4.5), sharex=True)
+    a.plot(times, fit.residual_px, "o-", ms=3)
+    bad = ~fit.converged
+    if bad.any():
+        a.plot(times[bad], fit.residual_px[bad], "rx", ms=8, label="not converged")
+        a.legend()
+    a.set_ylabel("mean residual (px)")
+    a.set_title("reprojection residual per frame")
+    a.grid(alpha=0.3)
+    b.bar(times, fit.iterations, width=0.8 * (times[1] - times[0]) if len(times) > 1 else 0.02)
+    b.set_ylabel("solver iterations")
+    b.set_xlabel("time (s)")
+    b.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
+def _input_frames(video: Path | None, n: int, w: int, h: int):
+    if video is None or not Path(video).is_file():
+        return [np.full((h, w, 3), 40, np.uint8)] * n
+    from facejax.vision.video import iter_video
+
+    frames = []
+    for f in iter_video(video):
+        frames.append(f)
+        if len(frames) == n:
+            break
+    return frames + [frames[-1]] * (n - len(frames))
+
+
+def write_resynthesis(path: Path, b, obs, fit, feats, frames, tick=None) -> None:
+    """input | resynthesized face | overlay (tracked red, fitted green), side by side."""
+    import cv2
+    import jax.numpy as jnp
+
+    from facejax.fit.observe import project_points, skin
+    from facejax.scene import FaceRenderer
+    from facejax.vision.video import write_video
+
+    h, w = frames[0].shape[:2]
+    renderer = FaceRenderer(b.face, w, h, camera=obs.camera, supersample=1)
+    dtype = obs.basis.origin.dtype
+    out = []
+    for k in range(len(fit.u)):
+        u, p, q = (jnp.asarray(a[k], dtype) for a in (fit.u, fit.pose, fit.q))
+        x = np.asarray(skin(obs, u, q), np.float64)
+        img = renderer.render(x, head_pose=(fit.pose[k, :3], fit.pose[k, 3:]))
+        uv = np.asarray(project_points(obs, p, jnp.asarray(x[np.asarray(obs.vertices)], dtype)))
+        over = frames[k].copy()
+        for (a, c), conf in zip(feats.uv[k], feats.confidence[k], strict=True):
+            if conf > 0:
+                cv2.circle(over, (int(round(a)), int(round(c))), 2, (230, 40, 40), -1)
+        for a, c in uv:
+            cv2.circle(over, (int(round(a)), int(round(c))), 1, (40, 230, 40), -1)
+        row = np.concatenate([frames[k], np.ascontiguousarray(img), over], 1)
+        cv2.putText(row, f"frame {k}  residual {fit.residual_px[k]:.2f} px", (8, 20),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        out.append(row)
+        if tick is not None:
+            tick()
+    write_video(path, out, fps=feats.fps)
+
+
+def write_retarget(path: Path, level: int, full_u: np.ndarray, fps: float, size, tick=None):
+    """The recovered controls on the generic face at ``level`` (static equilibria)."""
+    from facejax.commands.face import build
+    from facejax.scene import FaceRenderer
+    from facejax.simulation import static_pose
+    from facejax.vision.video import write_video
+
+    b = build({"level": level})
+    renderer = FaceRenderer(b.face, size, size, supersample=1)
+    x0, frames = None, []
+    for u in full_u:
+        skin = static_pose(b.model, u, x0=x0)
+        frames.append(np.ascontiguousarray(renderer.render(skin)))
+        if tick is not None:
+            tick()
+    write_video(path, frames, fps=fps)
+
+
+def fit_errors(full_u, truth, nframe) -> dict:
+    """Recovered-vs-true RMSE (all controls but gaze) against a synth clip's truth."""
+    from facejax.fit.observe import FIT_INDEX
+
+    if truth is None:
+        return {}
+    exc, act = truth
+    n = min(nframe, len(exc))
+    true = exc[:n].copy()
+    if act is not None:  # what the tissue saw: activations after activation dynamics
+        true[:, : act.shape[1]] = act[:n]
+    d = full_u[:n, FIT_INDEX] - true[:, FIT_INDEX]
+    dm = d[:, :35]
+    return {"rmse_activation": float(np.sqrt(np.mean(dm**2))),
+            "rmse_controls": float(np.sqrt(np.mean(d**2))),
+            "max_abs_error_activation": float(np.abs(dm).max()),
+            "jaw_rmse_rad": float(np.sqrt(np.mean(d[:, 35] ** 2))),
+            "truth": "truth/muscle_activation.csv (muscles), truth/activations.csv (others)"}
+
+
+def fit_into(folder: Path, args, prog, feats=None) -> dict:
+    """Run the fit of ``args`` (the options of ``facejax fit``) into ``folder``; the summary."""
+    from facejax.atomic import write_json
+    from facejax.controls import CONTROL_NAMES
+    from facejax.fit import io as fio
+    from facejax.fit.frame import fit_frames
+    from facejax.fit.observe import FIT_INDEX, NFIT
+    from facejax.fit.uncertainty import frame_std, identifiability
+    from facejax.vision.camera import intrinsics_from_fov
+
+    t_start = time.perf_counter()
+    timings = {}
+    settings = settings_from(args)
+    method = args.method or "gradient"
+    if method != "gradient" and not args.transducer:
+        raise FacejaxError(f"--method {method} needs --transducer DIR (a trained transducer)")
+    inp = Path(args.input)
+    video = None
+    if feats is None:
+        if inp.is_file() and inp.suffix.lower() in VIDEO_SUFFIXES:
+            video = inp
+            feats = _track_video(inp, folder / "tracking", prog)
+        else:
+            feats = fio.read_features(inp)
+    if video is None and feats.source.parent.joinpath("features.json").is_file():
+        import json
+
+        v = json.loads(feats.source.parent.joinpath("features.json").read_text()).get("video")
+        video = Path(v) if v else None
+    n = len(feats.uv) if args.max_frames is None else min(len(feats.uv), args.max_frames)
+    if n < 1:
+        raise FacejaxError("--max-frames must be at least 1")
+    uv, conf = feats.uv[:n], feats.confidence[:n]
+    camera = feats.camera
+    if camera is None:  # a pinhole from the image size; the pose's depth fits the scale
+        from facejax.vision.camera import Camera
+
+        fx, fy, cx, cy = intrinsics_from_fov(feats.width, feats.height, 30.0)
+        camera = Camera(fx, fy, cx, cy, np.eye(3), np.zeros(3), feats.width, feats.height)
+    fio.check_camera(camera, feats.width, feats.height, str(feats.source))
+    level = args.level if args.level is not None else (
+        feats.face.get("level", FIT_LEVEL) if feats.face else FIT_LEVEL)
+    spec = dict(feats.face) if feats.face and args.level is None else {"level": int(level)}
+    t = time.perf_counter()
+    b, obs = observer_for(spec, camera, feats.vertices, prog)
+    timings["model_s"] = time.perf_counter() - t
+    pose0 = feats.head_pose[:n] if feats.head_pose is not None else None
+    if pose0 is None or not np.all(np.isfinite(pose0)):
+        pose0 = _initial_pose(obs, uv, conf, pose0)
+    u0 = None
+    if method in ("transducer", "hybrid"):
+        from facejax.transducer import load_transducer, predict
+
+        tr = load_transducer(args.transducer)
+        t = time.perf_counter()
+        u0 = np.asarray(predict(tr, obs, uv, pose0), np.float64)
+        timings["transducer_s"] = time.perf_counter() - t
+    task = prog.add_task(f"fitting ({settings.solver})", total=n)
+    t = time.perf_counter()
+    if method == "transducer":
+        fit = _transducer_fit(obs, u0, pose0, uv, conf)
+    else:
+        fit = fit_frames(obs, uv, conf, pose0, settings, u0=u0,
+                         on_frame=lambda k: prog.advance(task, k))
+    prog.update(task, completed=n)
+    timings["fit_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    std, fisher, sigma = frame_std(obs, fit, uv, conf)
+    ident = identifiability(fisher, float(np.median(sigma)))
+    timings["uncertainty_s"] = time.perf_counter() - t
+    times = np.arange(n) / feats.fps
+    full_u = np.zeros((n, len(CONTROL_NAMES)))
+    full_u[:, FIT_INDEX] = fit.u
+    full_std = np.zeros_like(full_u)
+    full_std[:, FIT_INDEX] = std
+    _write_table(folder / "activations.csv", list(CONTROL_NAMES), times, full_u)
+    _write_table(folder / "activations_std.csv", list(CONTROL_NAMES), times, full_std)
+    au_names, aus = au_intensities(fit.u)
+    _write_table(folder / "aus.csv", au_names, times, aus)
+    from facejax.vision.tracks_io import write_head_pose_csv
+
+    write_head_pose_csv(folder / "head_pose.csv", fit.pose)
+    write_json(folder / "identifiability.json", ident)
+    _plot_activations(folder / "activations.png", times, full_u, full_std)
+    _plot_residuals(folder / "residuals.png", times, fit)
+    frames = _input_frames(video, n, feats.width, feats.height)
+    t = time.perf_counter()
+    task = prog.add_task("writing resynthesis.mp4", total=n)
+    write_resynthesis(folder / "resynthesis.mp4", b, obs, fit, _slice(feats, n), frames,
+                      lambda: prog.advance(task))
+    if args.retarget_level is not None:
+        task = prog.add_task(f"retargeting to level {args.retarget_level}", total=n)
+        write_retarget(folder / "retarget.mp4", args.retarget_level, full_u, feats.fps,
+                       min(512, feats.height), lambda: prog.advance(task))
+    timings["video_s"] = time.perf_counter() - t
+    truth = fio.read_truth(feats.clip_folder or (video.parent if video else None), n)
+    timings["total_s"] = time.perf_counter() - t_start
+    summary = {
+        "command": "facejax fit", "method": method, "mode": "frame",
+        "solver": settings.solver, "settings": settings.__dict__, "frames": n,
+        "fps": feats.fps, "points": int(uv.shape[1]), "face": spec,
+        "reduced_rank": int(obs.basis.rank), "fitted_controls": NFIT,
+        "residual_px": [round(float(r), 4) for r in fit.residual_px],
+        "mean_residual_px": float(np.mean(fit.residual_px)),
+        "converged": [bool(c) for c in fit.converged],
+        "frames_not_converged": [int(k) for k in np.flatnonzero(~fit.converged)],
+        "iterations": [int(i) for i in fit.iterations],
+        "seconds_per_frame": fit.seconds_per_frame,
+        "first_frame_s_including_compile": fit.compile_s,
+        "feature_noise_px": float(np.median(sigma)),
+        "unidentifiable": ident["unidentifiable"],
+        "errors_vs_truth": fit_errors(full_u, truth, n),
+        "timings_s": {k: round(v, 3) for k, v in timings.items()},
+    }
+    write_json(folder / "summary.json", summary)
+    cfg = {"command": "fit", "input": str(inp), "method": method,
+           "settings": settings.__dict__, "face": spec, "max_frames": args.max_frames,
+           "retarget_level": args.retarget_level, "versions": versions()}
+    write_json(folder / "config.json", cfg)
+    return summary
+
+
+def _slice(feats, n):
+    import dataclasses
+
+    return dataclasses.replace(feats, uv=feats.uv[:n], confidence=feats.confidence[:n])
+
+
+def _initial_pose(obs, uv, conf, pose0):
+    """Head poses by PnP on the neutral model's points where the features carry none."""
+    import jax.numpy as jnp
+
+    from facejax.fit.observe import NFIT, points_3d
+    from facejax.vision.headpose import solve_head_pose
+
+    p3 = np.asarray(points_3d(obs, jnp.zeros(NFIT, obs.basis.origin.dtype),
+                              jnp.zeros(obs.basis.rank, obs.basis.origin.dtype)), np.float64)
+    out = np.zeros((len(uv), 6))
+    for k in range(len(uv)):
+        if pose0 is not None and np.all(np.isfinite(pose0[k])):
+            out[k] = pose0[k]
+            continue
+        r = solve_head_pose(uv[k], p3, obs.camera, confidence=conf[k])
+        out[k] = r.pose
+    return out
+
+
+def _transducer_fit(obs, u0, pose0, uv, conf):
+    """A :class:`FrameFit` of the network's prediction alone (residuals of its controls)."""
+    import jax.numpy as jnp
+
+    from facejax.fit.frame import FrameFit, reprojection_px
+    from facejax.fit.observe import equilibrium_q
+
+    dtype = obs.basis.origin.dtype
+    qs, res = [], []
+    t = time.perf_counter()
+    for k in range(len(u0)):
+        u = jnp.asarray(u0[k], dtype)
+        q = equilibrium_q(obs, u)
+        qs.append(np.asarray(q))
+        res.append(float(reprojection_px(obs, u, jnp.asarray(pose0[k], dtype), q,
+                                         jnp.asarray(uv[k], dtype), jnp.asarray(conf[k], dtype))))
+    n = len(u0)
+    return FrameFit(u=np.asarray(u0), pose=np.asarray(pose0), q=np.stack(qs),
+                    residual_px=np.asarray(res), converged=np.ones(n, bool),
+                    iterations=np.zeros(n, np.int64),
+                    seconds=np.full(n, (time.perf_counter() - t) / n))
+
+
+def _track_video(video: Path, folder: Path, prog):
+    """Track a video with ``facejax track``'s defaults into ``folder``; its Features."""
+    from facejax.commands import track as track_cmd
+    from facejax.fit.io import read_features
+
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    track_cmd.register(sub)
+    targs = parser.parse_args(["track", str(video), "--out", str(folder)])
+    folder.mkdir(parents=True)
+    track_cmd.track_into(folder, targs, prog=prog)
+    return read_features(folder)
+
+
+# ----------------------------------------------------------------------------- command
+
+
+def cmd_fit(args) -> int:
+    from rich.console import Console
+
+    from facejax.atomic import atomic_path
+
+    inp = Path(args.input)
+    if not inp.exists():
+        raise FacejaxError(f"{inp}: no such video, features folder or file")
+    if args.level is not None and not 0 <= args.level <= 3:
+        raise FacejaxError(f"--level must be in 0-3, got {args.level}")
+    if args.retarget_level is not None and not 0 <= args.retarget_level <= 3:
+        raise FacejaxError(f"--retarget-level must be in 0-3, got {args.retarget_level}")
+    settings_from(args)  # config errors before any work
+    out = Path(args.out)
+    check_out(out, args.force)
+    console = Console(stderr=True)
+    with progress(console) as prog, atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        s = fit_into(tmp, args, prog)
+    err = s["errors_vs_truth"]
+    msg = (f"fit {s['frames']} frames: mean residual {s['mean_residual_px']:.3f} px, "
+           f"{s['seconds_per_frame']:.2f} s/frame, {len(s['frames_not_converged'])} not "
+           "converged")
+    if err:
+        msg += f"; activation RMSE vs truth {err['rmse_activation']:.4f}"
+    console.print(msg)
+    print(f"results: {out}")
+    return 0

@@ -1,0 +1,145 @@
+"""Inputs of ``facejax fit``: features (from ``facejax track`` or a clip folder), camera, truth.
+
+A *features folder* is what ``facejax track`` writes (``features.csv``, ``features.json``,
+``head_pose.csv``); a bare ``features.csv`` (or imported tracks) works when its points are the
+iBUG-68 ids 0-67 or a ``features.json`` beside it maps ids to mesh vertices. Checks (one-line
+errors naming the file): unknown scheme, points the map does not know, point count, NaN
+coordinates of confident points, every point at low confidence, a camera whose image size
+differs from the features'.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from facejax.errors import FacejaxError
+from facejax.vision import tracks_io as io
+
+MIN_CONFIDENCE = 0.2  # below this a point does not enter the fit
+MIN_POINTS = 12
+
+
+@dataclasses.dataclass
+class Features:
+    uv: np.ndarray  # (nframe, n, 2) px
+    confidence: np.ndarray  # (nframe, n); 0 where a point is not used
+    vertices: np.ndarray  # (n,) mesh vertex of each point
+    ids: np.ndarray  # (n,) point ids (0-67 iBUG-68, >= 68 skin points)
+    head_pose: np.ndarray | None  # (nframe, 6) or None
+    camera: object | None  # facejax.vision.camera.Camera
+    width: int
+    height: int
+    fps: float
+    face: dict | None  # face spec of the tracker ({"level": N}, ...)
+    source: Path
+    clip_folder: Path | None  # a synth clip folder (with truth/) when known
+
+
+def _json(path: Path) -> dict:
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise FacejaxError(f"{path}: cannot read JSON ({err})") from None
+    if not isinstance(d, dict):
+        raise FacejaxError(f"{path}: expected a JSON object")
+    return d
+
+
+def read_features(path, face=None) -> Features:
+    """Features from a ``facejax track`` folder, its ``features.csv`` or a track file."""
+    p = Path(path)
+    if not p.exists():
+        raise FacejaxError(f"{p}: no such features folder or file")
+    folder = p if p.is_dir() else p.parent
+    csv = folder / "features.csv" if p.is_dir() else p
+    if not csv.is_file():
+        raise FacejaxError(f"{folder}: no features.csv (expected a `facejax track` results "
+                           "folder, a features.csv or a video)")
+    meta_path = folder / "features.json"
+    meta = _json(meta_path) if meta_path.is_file() else {}
+    scheme = meta.get("scheme", io.SCHEME)
+    if scheme != io.SCHEME:
+        raise FacejaxError(f"{meta_path}: unknown point scheme {scheme!r}; expected "
+                           f"{io.SCHEME!r} (ids 0-67 iBUG-68, then skin points)")
+    table = io.read_tracks(csv)
+    keys = list(table.keys)
+    if not all(isinstance(k, int) for k in keys):
+        bad = next(k for k in keys if not isinstance(k, int))
+        raise FacejaxError(f"{csv}: point {bad!r} is not a numeric id of the {io.SCHEME} "
+                           "scheme (import named points with `facejax track --import-tracks "
+                           "--correspondence`)")
+    if "landmark_vertices" in meta:
+        lv = list(meta["landmark_vertices"])
+        pid = list(meta.get("point_ids", range(len(lv))))
+        if len(pid) != len(lv):
+            raise FacejaxError(f"{meta_path}: point_ids and landmark_vertices differ in length")
+        if len(keys) != len(pid):
+            raise FacejaxError(f"{csv}: {len(keys)} points, but {meta_path} lists {len(pid)}")
+        where = {k: i for i, k in enumerate(pid)}
+        unknown = [k for k in keys if k not in where]
+        if unknown:
+            raise FacejaxError(f"{csv}: point id {unknown[0]} is not in {meta_path}'s point_ids")
+        vertices = np.array([lv[where[k]] for k in keys], np.int64)
+    else:
+        if any(k >= io.NIBUG or k < 0 for k in keys):
+            raise FacejaxError(f"{csv}: points beyond the iBUG-68 ids need a features.json "
+                               "beside it that maps ids to mesh vertices (landmark_vertices)")
+        if face is None:
+            raise FacejaxError(f"{csv}: no features.json: give the face (--level or --mesh)")
+        vertices = np.asarray(face.ibug68, np.int64)[keys]
+    uv, conf = table.uv, np.where(table.confidence >= MIN_CONFIDENCE, table.confidence, 0.0)
+    if np.any(~np.isfinite(uv) & (conf[..., None] > 0)):
+        f, j = np.argwhere(np.any(~np.isfinite(uv), -1) & (conf > 0))[0]
+        raise FacejaxError(f"{csv}: frame {f}, point {keys[j]}: coordinate is NaN with "
+                           f"confidence {conf[f, j]:g} > 0")
+    uv = np.where(np.isfinite(uv), uv, 0.0)
+    used = np.sum(conf > 0, axis=1)
+    if np.all(used < MIN_POINTS):
+        raise FacejaxError(f"{csv}: every frame has fewer than {MIN_POINTS} points with "
+                           f"confidence >= {MIN_CONFIDENCE} (the most: {int(used.max())}); "
+                           "nothing to fit")
+    pose_path = folder / "head_pose.csv"
+    pose = io.read_head_pose_csv(pose_path) if pose_path.is_file() else None
+    if pose is not None and len(pose) != len(uv):
+        raise FacejaxError(f"{pose_path}: {len(pose)} frames, but {csv} has {len(uv)}")
+    camera = None
+    if "camera" in meta:
+        from facejax.vision.camera import camera_from_json
+
+        camera = camera_from_json(meta["camera"], where=f"{meta_path}:camera")
+    width = int(meta.get("width", camera.size[0] if camera is not None else 0))
+    height = int(meta.get("height", camera.size[1] if camera is not None else 0))
+    clip = meta.get("clip")
+    clip_folder = Path(clip).parent if clip else None
+    return Features(uv=uv, confidence=conf, vertices=vertices, ids=np.asarray(keys),
+                    head_pose=pose, camera=camera, width=width, height=height,
+                    fps=float(meta.get("fps", 30.0)), face=meta.get("face"), source=csv,
+                    clip_folder=clip_folder)
+
+
+def check_camera(camera, width: int, height: int, where: str) -> None:
+    """A camera must have the features' image size."""
+    if width and height and tuple(camera.size) != (width, height):
+        raise FacejaxError(f"{where}: camera image size {camera.size[0]}x{camera.size[1]} does "
+                           f"not match the features' {width}x{height}")
+
+
+def read_truth(folder: Path | None, nframe: int):
+    """(excitations (nframe, ncontrol), activations (nframe, nmuscle)) of a synth clip folder's
+    ``truth/``, or None."""
+    if folder is None:
+        return None
+    t = Path(folder) / "truth"
+    if not (t / "activations.csv").is_file():
+        return None
+
+    def table(p):
+        a = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
+        return a[:nframe, 2:]
+
+    act = t / "muscle_activation.csv"
+    return table(t / "activations.csv"), (table(act) if act.is_file() else None)

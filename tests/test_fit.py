@@ -1,0 +1,192 @@
+"""The reduced equilibrium, the observation model's pieces, fit inputs and uncertainty."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from facejax import reduced as R
+from facejax.errors import FacejaxError
+from facejax.face import Controls, build_face_model
+from facejax.integrate import EquilibriumSolver, equilibrium
+
+
+@pytest.fixture(scope="module")
+def patch_model():
+    from conftest import _patch_face
+
+    return build_face_model(_patch_face(6), with_muscles=False, dtype=np.float64)
+
+
+def _load(model, scale):
+    """A smooth downward push on the skin nodes, N."""
+    f = np.zeros((model.nfree, 3))
+    f[: model.nvert, 2] = -0.02
+    f[: model.nvert, 0] = 0.01 * np.linspace(-1, 1, model.nvert)
+    return scale * jnp.asarray(f)
+
+
+def _patch_basis(model, extra=6):
+    """A basis spanning the exact equilibria of two loads, plus random directions."""
+    tight = EquilibriumSolver(newton_steps=40, tol=1e-12, cg_rtol=1e-10, cg_max_steps=2000)
+    origin = equilibrium(model, Controls.zeros(model), solver=tight).x
+    cols = []
+    for s in (1.0, 2.0):
+        c = Controls.zeros(model).replace(external=_load(model, s))
+        cols.append(np.asarray(equilibrium(model, c, x0=origin, solver=tight).x - origin).ravel())
+    rng = np.random.default_rng(0)
+    cols += list(rng.normal(size=(extra, 3 * model.nfree)) * 1e-4)
+    q, _ = np.linalg.qr(np.stack(cols, 1))
+    return R.with_stiffness(model, origin, jnp.asarray(q.reshape(model.nfree, 3, -1)),
+                            jnp.ones(q.shape[1])), tight
+
+
+def test_reduced_equilibrium_matches_the_full_solve_in_its_span(patch_model):
+    rb, tight = _patch_basis(patch_model)
+    c = Controls.zeros(patch_model).replace(external=_load(patch_model, 2.0))
+    solver = R.ReducedSolver(newton_steps=200, tol=1e-13)
+    q = R.solve_reduced(patch_model, rb, c, solver=solver)
+    x_red = R.positions(patch_model, rb, c, q)
+    x_full = equilibrium(patch_model, c, x0=rb.origin, solver=tight).x
+    # The full solve's answer lies in the span; the two differ by the full solve's skull
+    # projection and tolerance (a few µm on this 6 mm thick patch under a ~5 mm push).
+    assert float(R.stationarity(patch_model, rb, c, q)) < 1e-6
+    assert float(jnp.max(jnp.abs(x_red - x_full))) < 1e-5
+    assert float(jnp.max(jnp.abs(x_full - rb.origin))) > 1e-3
+
+
+def test_reduced_equilibrium_gradient_matches_finite_differences(patch_model):
+    rb, _ = _patch_basis(patch_model)
+    solver = R.ReducedSolver(newton_steps=200, tol=1e-13, cg_steps=60, cg_rtol=1e-12)
+    w = jnp.asarray(np.random.default_rng(1).normal(size=rb.rank))
+
+    def objective(s):
+        c = Controls.zeros(patch_model).replace(external=_load(patch_model, s))
+        return jnp.dot(w, R.solve_reduced(patch_model, rb, c, solver=solver))
+
+    s0, h = 1.3, 1e-4
+    fd = (objective(s0 + h) - objective(s0 - h)) / (2 * h)
+    # The chord solve stalls at a force residual of ~1e-7 N (rounding in its back-tracking),
+    # which limits the finite difference itself to a few 1e-4.
+    assert float(jax.grad(objective)(s0)) == pytest.approx(float(fd), rel=1e-3)
+    assert float(jax.jvp(objective, (s0,), (1.0,))[1]) == pytest.approx(float(fd), rel=1e-3)
+
+
+def test_uncarry_inverts_carry_with_jaw_and_lids():
+    from facejax.mesh import generic_face
+
+    model = build_face_model(generic_face(0), dtype=np.float64)
+    y = model.rest + 1e-3
+    pose = jnp.asarray([0.3, 0.7, 0.2])
+    back = R.uncarry(model, R.carry(model, y, pose), pose)
+    assert float(jnp.max(jnp.abs(back - y))) < 1e-12
+    from facejax.face import kinematic_guess
+
+    c = Controls.zeros(model).replace(jaw=0.3, eyelid=[0.7, 0.2])
+    assert np.allclose(R.carry(model, model.rest, pose), kinematic_guess(model, c), atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+def _features_folder(tmp_path, n=70, frames=2, scheme="ibug68+skin", conf=0.9, nan=False,
+                     camera_size=(512, 512)):
+    from facejax.vision.camera import camera_to_json, frontal_camera
+
+    d = tmp_path / "feat"
+    d.mkdir()
+    rows = ["frame,landmark,u,v,confidence"]
+    for f in range(frames):
+        for i in range(n):
+            u = "nan" if (nan and f == 1 and i == 3) else f"{100 + i:.1f}"
+            rows.append(f"{f},{i},{u},{200 + f:.1f},{conf}")
+    (d / "features.csv").write_text("\n".join(rows) + "\n")
+    meta = {"scheme": scheme, "point_ids": list(range(n)),
+            "landmark_vertices": list(range(10, 10 + n)), "width": 512, "height": 512,
+            "fps": 30.0, "face": {"level": 0},
+            "camera": camera_to_json(frontal_camera(*camera_size))}
+    (d / "features.json").write_text(json.dumps(meta))
+    return d
+
+
+def test_read_features_maps_ids_to_vertices(tmp_path):
+    from facejax.fit.io import read_features
+
+    f = read_features(_features_folder(tmp_path))
+    assert f.uv.shape == (2, 70, 2) and f.vertices[5] == 15 and f.fps == 30.0
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"scheme": "dlib5"}, "unknown point scheme"),
+    ({"nan": True}, "NaN"),
+    ({"conf": 0.05}, "fewer than"),
+])
+def test_read_features_rejects_bad_input(tmp_path, kw, match):
+    from facejax.fit.io import read_features
+
+    with pytest.raises(FacejaxError, match=match):
+        read_features(_features_folder(tmp_path, **kw))
+
+
+def test_read_features_rejects_a_wrong_point_count(tmp_path):
+    from facejax.fit.io import read_features
+
+    d = _features_folder(tmp_path)
+    meta = json.loads((d / "features.json").read_text())
+    meta["point_ids"] = meta["point_ids"][:60]
+    meta["landmark_vertices"] = meta["landmark_vertices"][:60]
+    (d / "features.json").write_text(json.dumps(meta))
+    with pytest.raises(FacejaxError, match="70 points, but"):
+        read_features(d)
+
+
+def test_camera_that_does_not_match_the_features_is_refused(tmp_path):
+    from facejax.fit.io import check_camera, read_features
+
+    f = read_features(_features_folder(tmp_path, camera_size=(640, 480)))
+    with pytest.raises(FacejaxError, match="does not match"):
+        check_camera(f.camera, f.width, f.height, "features")
+
+
+def test_fit_command_reports_a_missing_input(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "facejax.cli", "fit", str(tmp_path / "none.mp4"),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode != 0
+    assert "none.mp4" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def test_au_intensities_recover_an_action_unit():
+    from facejax.commands.fit import au_intensities
+    from facejax.expressions import au_controls
+    from facejax.fit.observe import FIT_INDEX
+
+    u = au_controls({"AU12": 0.6, "AU1": 0.3})[FIT_INDEX]
+    names, aus = au_intensities(u[None])
+    assert aus[0, names.index("AU12")] == pytest.approx(0.6, abs=1e-6)
+    assert aus[0, names.index("AU1")] == pytest.approx(0.3, abs=1e-6)
+
+
+def test_identifiability_names_controls_the_features_cannot_tell_apart():
+    from facejax.fit.observe import FIT_CONTROLS, NFIT
+    from facejax.fit.uncertainty import control_covariance, identifiability
+
+    rng = np.random.default_rng(0)
+    j = rng.normal(size=(200, NFIT + 6))
+    j[:, 1] = j[:, 0]  # two controls that move the features identically
+    j[:, 5] = 0.0  # a control the features do not see
+    fisher = j.T @ j
+    rep = identifiability(fisher, sigma_px=0.5)
+    assert FIT_CONTROLS[5] in rep["unidentifiable"]
+    assert [FIT_CONTROLS[0], FIT_CONTROLS[1]] in [p[:2] for p in rep["confused_pairs"]]
+    # the covariance of a well-posed block is σ² F⁻¹
+    cov = control_covariance(np.eye(NFIT + 6) * 4.0, 0.5)
+    assert np.allclose(np.diag(cov), 0.25 / 4.0, rtol=1e-4)
