@@ -135,22 +135,22 @@ default)::
 
     # Inverse fitting of controls to features (facejax fit).
     [fit]
-    mode = "frame"                      # frame (quasi-static per frame) or sequence (dynamic)
-    method = "gradient"                 # gradient, transducer or hybrid (network, then gradient)
-    solver = "levenberg_marquardt"      # levenberg_marquardt, gauss_newton, bfgs, lbfgsb, ...
-    max_steps = 100                     # solver iterations per frame (or per sequence)
-    tol = 1e-06                         # solver tolerance (relative)
-    l2_weight = 0.001                   # L2 regularisation of the activations
-    sparsity_weight = 0.001             # sparsity (L1-like) regularisation of the activations
-    symmetry_weight = 0.0               # left/right symmetry prior
-    temporal_weight = 0.01              # temporal smoothness between frames
-    pose = "joint"                      # head pose: joint (estimated) or given (head_pose.csv)
-    warm_start = true                   # start each frame from the previous frame's solution
-    batch_frames = 1                    # frames solved together with vmap
-    checkpoint = true                   # sequence mode: gradient checkpointing of the rollout
-    uncertainty = true                  # per-control standard deviations (Gauss-Newton Hessian)
-    # level = <none>                    # Loop level used inside the fit (none: face.level)
-    # transducer = <none>               # trained transducer folder (method transducer, hybrid)
+    mode = "frame"              # frame (quasi-static per frame) or sequence (dynamic)
+    method = "gradient"         # gradient, transducer or hybrid (network, then gradient)
+    solver = "lbfgsb"           # lbfgsb, projected_gradient, levenberg_marquardt, ...
+    max_steps = 60              # solver iterations per frame (or per sequence)
+    tol = 1e-05                 # solver tolerance (relative)
+    l2_weight = 0.001           # L2 regularisation of the activations
+    sparsity_weight = 0.001     # sparsity (L1-like) regularisation of the activations
+    symmetry_weight = 0.0       # left/right symmetry prior
+    temporal_weight = 0.01      # temporal smoothness between frames
+    pose = "joint"              # head pose: joint (estimated) or given (head_pose.csv)
+    warm_start = true           # start each frame from the previous frame's solution
+    batch_frames = 1            # frames solved together with vmap
+    checkpoint = true           # sequence mode: gradient checkpointing of the rollout
+    uncertainty = true          # per-control standard deviations (Gauss-Newton Hessian)
+    # level = <none>            # Loop level used inside the fit (none: face.level)
+    # transducer = <none>       # trained transducer folder (method transducer, hybrid)
 
     # The learned baseline: an MLP from features to controls (facejax transducer).
     [transducer]
@@ -707,10 +707,10 @@ class FitConfig(Section):
         "gradient", "gradient, transducer or hybrid (network, then gradient)")
     solver: Literal["levenberg_marquardt", "gauss_newton", "bfgs", "lbfgsb",
                     "projected_gradient"] = _f(
-        "levenberg_marquardt", "levenberg_marquardt, gauss_newton, bfgs, lbfgsb, ...")
-    max_steps: int = _f(100, "solver iterations per frame (or per sequence)",
+        "lbfgsb", "lbfgsb, projected_gradient, levenberg_marquardt, ...")
+    max_steps: int = _f(60, "solver iterations per frame (or per sequence)",
                         Interval(1, 10**6))
-    tol: float = _f(1e-6, "solver tolerance (relative)", POSITIVE)
+    tol: float = _f(1e-5, "solver tolerance (relative)", POSITIVE)
     l2_weight: float = _f(1e-3, "L2 regularisation of the activations", NONNEGATIVE)
     sparsity_weight: float = _f(1e-3, "sparsity (L1-like) regularisation of the activations",
                                 NONNEGATIVE)

@@ -88,7 +88,7 @@ def face_controls(model, vec):
     vec = jnp.asarray(vec, model.rest.dtype)
     c = Controls.zeros(model)
     return Controls(external=c.external, jaw=vec[_INDEX["jaw_open"]],
-                    activation=vec[:NMUSCLE],
+                    activation=vec[:model.muscles.nmuscle],  # none on a muscle-less model
                     eyelid=vec[_INDEX["eyelid_close_l"]:_INDEX["eyelid_close_r"] + 1],
                     gaze=vec[_INDEX["gaze_yaw"]:_INDEX["gaze_pitch"] + 1])
 

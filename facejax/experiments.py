@@ -52,7 +52,7 @@ Kind = Callable[[Config, Path, Any], dict]
 
 KINDS: dict[str, Kind] = {}
 # Kinds other issues register: the name, and who provides it (for the error until they do).
-PLANNED = {"fit": "inverse fitting (facejax.fit)", "train": "the transducer (facejax.transducer)",
+PLANNED = {"train": "the transducer (facejax.transducer)",
            "compare": "the transducer (facejax.transducer)"}
 SWEEP_SUFFIX = ".sweep-part"
 
@@ -660,6 +660,44 @@ def _track_error(features: Path, truth: Path, npoint: int) -> dict:
 
 def _neck_metrics(summary: dict, keys) -> dict:
     return {k: summary[k] for k in keys if k in summary}
+
+
+@register_kind("fit")
+def kind_fit(cfg: Config, out: Path, progress) -> dict:
+    """Fit as ``facejax fit``: ``experiment.input`` (a video, a ``facejax track`` folder or its
+    features.csv); without an input, a clip is first synthesized from the experiment's timeline
+    or expression (as the synth kind: clip/) and tracked (tracking/), so the fit's errors
+    against the hidden truth are measured. Reads ``[fit]`` (mode, method, transducer, solver,
+    max_steps, tol, the weights, pose, batch_frames, level). Files: fit/ (activations.csv,
+    activations_std.csv, aus.csv, head_pose.csv, summary.json, identifiability.json, plots,
+    resynthesis.mp4)."""
+    import argparse
+
+    from facejax.commands.fit import _track_video, fit_into
+    from facejax.fit.frame import FitSettings
+
+    f = cfg.fit
+    feats = None
+    if cfg.experiment.input is not None:
+        inp = _path("experiment.input", cfg.experiment.input,
+                    "a video, features folder or features.csv", "fit")
+    else:
+        kind_synth(cfg, out / "clip", progress)
+        feats = _track_video(out / "clip" / "video.mp4", out / "tracking", progress)
+        inp = out / "tracking"
+    args = argparse.Namespace(input=str(inp), config=None, solver=None, method=f.method,
+                              transducer=f.transducer, level=f.level, max_frames=None,
+                              retarget_level=None, mode=f.mode)
+    (out / "fit").mkdir(parents=True, exist_ok=True)
+    s = fit_into(out / "fit", args, progress, feats=feats,
+                 settings=FitSettings.from_config(f))
+    keep = ("frames", "mode", "solver", "mean_residual_px", "seconds_per_frame",
+            "frames_not_converged", "errors_vs_truth", "unidentifiable", "reduced_rank")
+    metrics = {k: s[k] for k in keep}
+    for k in ("sequence", "frame_mode"):
+        if k in s:
+            metrics[k] = {kk: v for kk, v in s[k].items() if kk != "residual_px"}
+    return {**metrics, "timings_s": s["timings_s"]}
 
 
 @register_kind("neck_simulate")

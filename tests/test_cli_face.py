@@ -55,7 +55,7 @@ def test_demo_writes_a_complete_results_folder(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--level", "0", "--duration", "0.1", "--fps", "30",
                  "--expression-duration", "0.2", "--expression-fps", "10", "--size", "160",
-                 "--out", str(out)]) == 0
+                 "--no-fit", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert str(out) in printed and "equilibrium" in printed
     for name in DEMO_FILES:

@@ -190,3 +190,125 @@ def test_identifiability_names_controls_the_features_cannot_tell_apart():
     # the covariance of a well-posed block is σ² F⁻¹
     cov = control_covariance(np.eye(NFIT + 6) * 4.0, 0.5)
     assert np.allclose(np.diag(cov), 0.25 / 4.0, rtol=1e-4)
+
+
+@pytest.mark.slow
+def test_inverse_demo_synthesizes_tracks_and_fits_a_clip(tmp_path):
+    """The demo's main job end to end: synth -> track -> fit, with the outputs of `facejax fit`
+    and errors against the hidden truth (minutes: it builds the level-0 reduced basis)."""
+    from facejax.commands.common import NullProgress
+    from facejax.commands.fit import inverse_demo
+
+    s = inverse_demo(tmp_path, NullProgress(), size=256, max_steps=15)
+    fit = tmp_path / "fit"
+    for name in ("activations.csv", "activations_std.csv", "aus.csv", "head_pose.csv",
+                 "summary.json", "identifiability.json", "activations.png", "residuals.png",
+                 "resynthesis.mp4", "config.json"):
+        assert (fit / name).is_file(), name
+    assert len(s["converged"]) == s["frames"] == 9
+    assert np.isfinite(s["errors_vs_truth"]["rmse_activation"])
+    assert s["mean_residual_px"] < 3.0
+
+
+# ----------------------------------------------------------------------------- gradients
+
+
+@pytest.fixture(scope="module")
+def small_observer():
+    """Level 0 in float64 with a 6-mode basis (random smooth modes about the rest lattice)."""
+    from facejax.fit.observe import Observer
+    from facejax.mesh import generic_face
+    from facejax.scene import framing_camera
+
+    face = generic_face(0)
+    model = build_face_model(face, dtype=np.float64)
+    rng = np.random.default_rng(3)
+    xs = np.asarray(model.rest)
+    modes = [np.sin(xs @ rng.normal(size=3) * 40.0 + rng.uniform(0, 6)) [:, None] *
+             rng.normal(size=3) for _ in range(6)]
+    q, _ = np.linalg.qr(np.stack([m.ravel() for m in modes], 1))
+    rb = R.with_stiffness(model, model.rest, jnp.asarray(q.reshape(model.nfree, 3, -1)),
+                          jnp.ones(6))
+    cam = framing_camera(face, 256, 256)
+    solver = R.ReducedSolver(newton_steps=100, tol=1e-12, cg_steps=20, cg_rtol=1e-13)
+    return Observer(model, rb, cam, jnp.asarray(face.ibug68), solver)
+
+
+@pytest.mark.slow  # level 0 in float64: minutes of compilation and solves on 2 cores
+def test_frame_cost_gradient_matches_finite_differences(small_observer):
+    from facejax.fit.frame import FitSettings, FrameData, residual_vector
+    from facejax.fit.observe import NFIT, observe
+
+    obs = small_observer
+    u_true = np.zeros(NFIT)
+    u_true[[2, 9, 35]] = [0.4, 0.3, 0.1]
+    pose = jnp.asarray([0.05, -0.1, 0.02, 0.003, -0.002, 0.01])
+    target = observe(obs, jnp.asarray(u_true), pose)[0] + 0.3
+    d = FrameData(target, jnp.ones(68), jnp.zeros(NFIT), pose, jnp.zeros(6))
+    s = FitSettings(symmetry_weight=0.01)
+
+    def cost(theta):
+        return jnp.sum(residual_vector(obs, s, theta[:NFIT], theta[NFIT:], d) ** 2)
+
+    theta = jnp.concatenate([jnp.full(NFIT, 0.2).at[35].set(0.05), pose])
+    g = jax.grad(cost)(theta)
+    for i, h in ((2, 1e-5), (35, 1e-6), (NFIT + 1, 1e-6), (NFIT + 5, 1e-7)):
+        e = jnp.zeros_like(theta).at[i].set(h)
+        fd = (cost(theta + e) - cost(theta - e)) / (2 * h)
+        assert float(g[i]) == pytest.approx(float(fd), rel=1e-4, abs=1e-6), i
+
+
+@pytest.mark.slow
+def test_sequence_cost_gradient_matches_finite_differences(small_observer):
+    from facejax.fit.frame import FitSettings
+    from facejax.fit.observe import NFIT
+    from facejax.fit.sequence import reduced_dynamics, sequence_cost
+
+    obs = small_observer
+    dyn = reduced_dynamics(obs, 1 / 30)
+    carry0 = (jnp.zeros(6), jnp.zeros(6), jnp.zeros(obs.model.muscles.nmuscle))
+    rng = np.random.default_rng(4)
+    exc = jnp.asarray(rng.uniform(0.02, 0.1, (3, NFIT))).at[:, 35].set(0.02)
+    poses = jnp.zeros((3, 6)).at[:, 5].set(0.0)
+    target = jnp.asarray(rng.uniform(100, 150, (3, 68, 2)))
+    args = (obs, dyn, carry0, FitSettings(), target, jnp.ones((3, 68)), poses)
+    g = jax.grad(sequence_cost)(exc, *args)
+    for k, i, h in ((0, 2, 1e-5), (2, 9, 1e-5), (1, 35, 1e-6)):
+        e = jnp.zeros_like(exc).at[k, i].set(h)
+        fd = (sequence_cost(exc + e, *args) - sequence_cost(exc - e, *args)) / (2 * h)
+        assert float(g[k, i]) == pytest.approx(float(fd), rel=1e-5, abs=1e-8), (k, i)
+
+
+def test_fit_solver_names_agree_with_the_config_schema():
+    from facejax.config import FIT_SOLVERS
+    from facejax.fit.frame import SOLVERS
+
+    assert tuple(SOLVERS) == tuple(FIT_SOLVERS)
+
+
+def test_frame_cost_pose_gradient_matches_finite_differences_on_the_patch(patch_model):
+    """The observation and frame cost differentiated with respect to the head pose (fast: the
+    patch has no muscles, so the pose is what moves its points)."""
+    from facejax.fit.frame import FitSettings, FrameData, residual_vector
+    from facejax.fit.observe import NFIT, Observer
+    from facejax.vision.camera import frontal_camera
+
+    rb, _ = _patch_basis(patch_model)
+    obs = Observer(patch_model, rb, frontal_camera(256, 256), jnp.arange(patch_model.nvert),
+                   R.ReducedSolver(newton_steps=200, tol=1e-13, cg_steps=40, cg_rtol=1e-12))
+    rng = np.random.default_rng(2)
+    target = jnp.asarray(rng.uniform(100, 150, (patch_model.nvert, 2)))
+    d = FrameData(target, jnp.ones(patch_model.nvert), jnp.zeros(NFIT), jnp.zeros(6),
+                  jnp.zeros(rb.rank))
+    s = FitSettings()
+    u = jnp.full(NFIT, 0.1)
+
+    def cost(pose):
+        return jnp.sum(residual_vector(obs, s, u, pose, d) ** 2)
+
+    pose = jnp.asarray([0.05, -0.1, 0.02, 0.003, -0.002, 0.01])
+    g = jax.grad(cost)(pose)
+    for i, h in ((0, 1e-6), (1, 1e-6), (3, 1e-7), (5, 1e-7)):
+        e = jnp.zeros(6).at[i].set(h)
+        fd = (cost(pose + e) - cost(pose - e)) / (2 * h)
+        assert float(g[i]) == pytest.approx(float(fd), rel=1e-6), i

@@ -293,6 +293,9 @@ def register(subparsers) -> None:
                    metavar="F", help="frame rate of the expression rollouts (default 15)")
     d.add_argument("--size", type=int, default=480, metavar="PX",
                    help="height and width of each video panel, pixels (default 480)")
+    d.add_argument("--no-fit", action="store_true",
+                   help="skip the inverse demo (synthesize a smile with hidden truth, track "
+                        "it, recover its activations by gradient fitting: inverse/)")
     d.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a facejax results folder")
     d.set_defaults(handler=cmd_demo)
@@ -429,6 +432,17 @@ def cmd_demo(args) -> int:
             t = time.perf_counter()
             _write_landmarks_csv(tmp / "landmarks3d.csv", b.face, frames, times)
             timings["write_s"] = time.perf_counter() - t
+            prog.update(task, total=1, completed=1)
+            if not args.no_fit:
+                from facejax.commands.fit import inverse_demo
+
+                t = time.perf_counter()
+                (tmp / "inverse").mkdir()
+                inv = inverse_demo(tmp / "inverse", prog)
+                timings["inverse_s"] = time.perf_counter() - t
+                summary["inverse"] = {k: inv[k] for k in (
+                    "frames", "solver", "mean_residual_px", "seconds_per_frame",
+                    "frames_not_converged", "errors_vs_truth")}
             timings["total_s"] = time.perf_counter() - t_start
             summary["timings_s"] = {k: (None if v is None else round(v, 4))
                                     for k, v in timings.items()}
@@ -441,6 +455,15 @@ def cmd_demo(args) -> int:
             write_json(tmp / "config.json", config)  # last: marks the folder as a facejax result
             prog.update(task, total=1, completed=1)
     console.print(_summary_table(summary))
+    inv = summary.get("inverse")
+    if inv:
+        err = inv["errors_vs_truth"]
+        console.print(
+            f"inverse demo ({inv['frames']} frames, {inv['solver']}): activation RMSE vs the "
+            f"hidden truth {err.get('rmse_activation', float('nan')):.4f}, jaw RMSE "
+            f"{err.get('jaw_rmse_rad', float('nan')):.4f} rad, mean residual "
+            f"{inv['mean_residual_px']:.2f} px, {inv['seconds_per_frame']:.1f} s per frame "
+            "(inverse/fit/resynthesis.mp4)")
     print(f"results: {out}")  # plain print: a long path is never truncated or wrapped
     return 0
 

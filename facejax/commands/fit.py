@@ -42,7 +42,7 @@ FIT_LEVEL = 0  # the fit's default face level: the reduced model of level 0 is t
 
 
 def register(subparsers) -> None:
-    from facejax.fit.frame import SOLVERS
+    from facejax.config import FIT_SOLVERS as SOLVERS  # the parser must not import jax
 
     p = subparsers.add_parser(
         "fit", help="recover muscle activations from a video or tracked features",
@@ -53,8 +53,10 @@ def register(subparsers) -> None:
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
                    help=f"results folder (default {DEFAULT_OUT})")
     p.add_argument("--config", metavar="FILE", help="a config file (its [fit] section)")
-    p.add_argument("--mode", choices=("frame",), default=None,
-                   help="frame: quasi-static per frame (default)")
+    p.add_argument("--mode", choices=("frame", "sequence"), default=None,
+                   help="frame: quasi-static per frame (default); sequence: then the whole "
+                        "clip's excitations through the dynamic rollout (activation dynamics "
+                        "and tissue lag modelled)")
     p.add_argument("--solver", choices=SOLVERS, default=None,
                    help="optimiser (default: the config's, else lbfgsb)")
     p.add_argument("--method", choices=("gradient", "transducer", "hybrid"), default=None,
@@ -246,8 +248,10 @@ def write_retarget(path: Path, level: int, full_u: np.ndarray, fps: float, size,
     write_video(path, frames, fps=fps)
 
 
-def fit_errors(full_u, truth, nframe) -> dict:
-    """Recovered-vs-true RMSE (all controls but gaze) against a synth clip's truth."""
+def fit_errors(full_u, truth, nframe, against: str = "activation") -> dict:
+    """Recovered-vs-true RMSE (all controls but gaze) against a synth clip's truth: the
+    muscles' activations (what the tissue saw; per-frame fits recover these) or their
+    excitations (the controls; sequence fits recover these)."""
     from facejax.fit.observe import FIT_INDEX
 
     if truth is None:
@@ -255,7 +259,7 @@ def fit_errors(full_u, truth, nframe) -> dict:
     exc, act = truth
     n = min(nframe, len(exc))
     true = exc[:n].copy()
-    if act is not None:  # what the tissue saw: activations after activation dynamics
+    if act is not None and against == "activation":
         true[:, : act.shape[1]] = act[:n]
     d = full_u[:n, FIT_INDEX] - true[:, FIT_INDEX]
     dm = d[:, :35]
@@ -263,11 +267,13 @@ def fit_errors(full_u, truth, nframe) -> dict:
             "rmse_controls": float(np.sqrt(np.mean(d**2))),
             "max_abs_error_activation": float(np.abs(dm).max()),
             "jaw_rmse_rad": float(np.sqrt(np.mean(d[:, 35] ** 2))),
-            "truth": "truth/muscle_activation.csv (muscles), truth/activations.csv (others)"}
+            "against": against}
 
 
-def fit_into(folder: Path, args, prog, feats=None) -> dict:
-    """Run the fit of ``args`` (the options of ``facejax fit``) into ``folder``; the summary."""
+def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
+    """Run the fit of ``args`` (the options of ``facejax fit``) into ``folder``; the summary.
+    ``feats``: already-read :class:`facejax.fit.io.Features`; ``settings``: a FitSettings
+    (default: from ``args``)."""
     from facejax.atomic import write_json
     from facejax.controls import CONTROL_NAMES
     from facejax.fit import io as fio
@@ -278,7 +284,7 @@ def fit_into(folder: Path, args, prog, feats=None) -> dict:
 
     t_start = time.perf_counter()
     timings = {}
-    settings = settings_from(args)
+    settings = settings_from(args) if settings is None else settings
     method = args.method or "gradient"
     if method != "gradient" and not args.transducer:
         raise FacejaxError(f"--method {method} needs --transducer DIR (a trained transducer)")
@@ -332,13 +338,23 @@ def fit_into(folder: Path, args, prog, feats=None) -> dict:
                          on_frame=lambda k: prog.advance(task, k))
     prog.update(task, completed=n)
     timings["fit_s"] = time.perf_counter() - t
+    mode = args.mode or "frame"
+    seq = None
+    if mode == "sequence":
+        from facejax.fit.sequence import fit_sequence
+
+        task = prog.add_task("sequence fit through the rollout", total=None)
+        seq = fit_sequence(obs, uv, conf, fit.pose, fit, feats.fps, settings,
+                           max_steps=settings.max_steps)
+        prog.update(task, total=1, completed=1)
+        timings["sequence_s"] = seq.seconds
     t = time.perf_counter()
     std, fisher, sigma = frame_std(obs, fit, uv, conf)
     ident = identifiability(fisher, float(np.median(sigma)))
     timings["uncertainty_s"] = time.perf_counter() - t
     times = np.arange(n) / feats.fps
-    full_u = np.zeros((n, len(CONTROL_NAMES)))
-    full_u[:, FIT_INDEX] = fit.u
+    frame_u = _scatter(fit.u, n)
+    full_u = frame_u if seq is None else _scatter(seq.excitation, n)
     full_std = np.zeros_like(full_u)
     full_std[:, FIT_INDEX] = std
     _write_table(folder / "activations.csv", list(CONTROL_NAMES), times, full_u)
@@ -362,9 +378,12 @@ def fit_into(folder: Path, args, prog, feats=None) -> dict:
                        min(512, feats.height), lambda: prog.advance(task))
     timings["video_s"] = time.perf_counter() - t
     truth = fio.read_truth(feats.clip_folder or (video.parent if video else None), n)
+    if seq is not None:
+        _write_table(folder / "muscle_activation.csv", list(CONTROL_NAMES), times,
+                     _scatter(seq.activation, n))
     timings["total_s"] = time.perf_counter() - t_start
     summary = {
-        "command": "facejax fit", "method": method, "mode": "frame",
+        "command": "facejax fit", "method": method, "mode": mode,
         "solver": settings.solver, "settings": settings.__dict__, "frames": n,
         "fps": feats.fps, "points": int(uv.shape[1]), "face": spec,
         "reduced_rank": int(obs.basis.rank), "fitted_controls": NFIT,
@@ -377,15 +396,39 @@ def fit_into(folder: Path, args, prog, feats=None) -> dict:
         "first_frame_s_including_compile": fit.compile_s,
         "feature_noise_px": float(np.median(sigma)),
         "unidentifiable": ident["unidentifiable"],
-        "errors_vs_truth": fit_errors(full_u, truth, n),
+        "errors_vs_truth": (fit_errors(frame_u, truth, n) if seq is None
+                            else fit_errors(full_u, truth, n, "excitation")),
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
     }
+    if seq is not None:
+        summary["mode"] = "sequence"
+        summary["sequence"] = {
+            "residual_px": [round(float(r), 4) for r in seq.residual_px],
+            "mean_residual_px": float(np.mean(seq.residual_px)),
+            "iterations": seq.iterations, "converged": seq.converged,
+            "seconds": round(seq.seconds, 3),
+            "errors_vs_truth_activation": fit_errors(_scatter(seq.activation, n), truth, n),
+        }
+        summary["frame_mode"] = {"mean_residual_px": float(np.mean(fit.residual_px)),
+                                 "errors_vs_truth": fit_errors(frame_u, truth, n),
+                                 "errors_vs_truth_excitation": fit_errors(frame_u, truth, n,
+                                                                          "excitation")}
     write_json(folder / "summary.json", summary)
-    cfg = {"command": "fit", "input": str(inp), "method": method,
+    cfg = {"command": "fit", "input": str(inp), "method": method, "mode": mode,
            "settings": settings.__dict__, "face": spec, "max_frames": args.max_frames,
            "retarget_level": args.retarget_level, "versions": versions()}
     write_json(folder / "config.json", cfg)
     return summary
+
+
+def _scatter(u_fit, n):
+    """(n, ncontrol) control vectors of fitted controls (gaze 0)."""
+    from facejax.controls import CONTROL_NAMES
+    from facejax.fit.observe import FIT_INDEX
+
+    out = np.zeros((n, len(CONTROL_NAMES)))
+    out[:, FIT_INDEX] = u_fit
+    return out
 
 
 def _slice(feats, n):
@@ -481,3 +524,41 @@ def cmd_fit(args) -> int:
     console.print(msg)
     print(f"results: {out}")
     return 0
+
+
+# ----------------------------------------------------------------------------- the demo's job
+
+
+DEMO_TIMELINE = {"fps": 10, "duration": 0.8, "easing": "smooth", "keyframe": [
+    {"time": 0.0, "expression": "neutral"},
+    {"time": 0.5, "expression": "happiness", "intensity": 0.8},
+    {"time": 0.8, "expression": "happiness", "intensity": 0.8}]}
+
+
+def inverse_demo(folder: Path, prog, level: int = 0, size: int = 384, solver: str = "lbfgsb",
+                 max_steps: int = 40) -> dict:
+    """Synthesize a short smile with hidden truth (``clip/``), track it (``tracking/``), fit it
+    (``fit/``); returns the fit's summary (recovered-vs-true errors in ``errors_vs_truth``)."""
+    from facejax.commands.face import build
+    from facejax.commands.synth import simulate_clip, write_clip_folder
+    from facejax.expressions import timeline_from_dict
+
+    tl = timeline_from_dict(DEMO_TIMELINE, "demo timeline")
+    spec = {"level": int(level)}
+    task = prog.add_task("inverse demo: synthesizing a clip with hidden truth", total=None)
+    b = build(spec)
+    clip = simulate_clip(b, tl, tl.fps, tl.duration)
+    n = len(clip.times)
+    poses = np.zeros((n, 6))
+    write_clip_folder(folder / "clip", b, clip, spec, tl.fps, (size, size), poses)
+    prog.update(task, total=1, completed=1)
+    feats = _track_video(folder / "clip" / "video.mp4", folder / "tracking", prog)
+    args = argparse.Namespace(input=str(folder / "tracking"), config=None, solver=solver,
+                              method=None, transducer=None, level=level, max_frames=None,
+                              retarget_level=None, mode=None)
+    (folder / "fit").mkdir()
+    feats.clip_folder = folder / "clip"
+    from facejax.fit.frame import FitSettings
+
+    s = FitSettings(solver=solver, max_steps=max_steps)
+    return fit_into(folder / "fit", args, prog, feats=feats, settings=s)
