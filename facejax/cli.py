@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "facejax.neck.cli",
     "facejax.commands.track",
     "facejax.commands.fit",
+    "facejax.commands.transducer",
     "facejax.commands.config",
     "facejax.commands.run",
 )

@@ -1,0 +1,161 @@
+"""The data generator's equilibrium: BFGS on the reduced energy, started from the neutral
+Hessian.
+
+Generating training samples needs an equilibrium that is cheap per sample. A dense Newton step
+costs one reduced Hessian (r ≈ 84 tangents of the full energy, ~0.55 s on level 0, 2 cores),
+an energy gradient ~4 ms. BFGS whose initial inverse Hessian is the neutral face's reduced
+stiffness inverse (``ReducedBasis.stiffness_inv``), with a step back-tracked on the energy,
+costs one gradient per iteration and reaches a stationarity ‖∂Π/∂q‖ of ~1e-5 N in 20–40
+iterations on level 0 (measured on mixed samples: features within 0.01 px of a 300-iteration
+solve in most samples; the chord iteration with the same matrix needs several times more). The
+minimised energy is :func:`facejax.reduced.reduced_energy`, so the samples are the equilibria
+that :func:`facejax.fit.observe.observe` solves, to the solvers' tolerances.
+
+Head pose enters only the projection, so one solve serves several views
+(:func:`points_batch` then :func:`project_batch`).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from facejax.controls import face_controls
+from facejax.fit.observe import Observer, full_controls, points_3d, project_points
+from facejax.integrate import backtrack
+from facejax.reduced import reduced_energy
+
+
+class BFGSSolver(eqx.Module):
+    """At most ``iterations`` BFGS updates, stopping when an update is below ``tol`` m."""
+
+    iterations: int = 30
+    tol: float = 1e-6
+
+
+DEFAULT_SOLVER = BFGSSolver()
+
+
+def neutral_stiffness_inv(obs: Observer) -> jax.Array:
+    """(r, r) m/N: the inverse reduced Hessian at the neutral face (the basis's own
+    ``stiffness_inv`` when it carries one)."""
+    kinv = getattr(obs.basis, "stiffness_inv", None)
+    if kinv is not None:
+        return jnp.asarray(kinv)
+    from facejax.face import Controls
+
+    q = jnp.zeros(obs.basis.rank, obs.basis.origin.dtype)
+    h = jax.jit(jax.jacfwd(jax.grad(reduced_energy)))(
+        q, (obs.model, obs.basis, Controls.zeros(obs.model)))
+    return jnp.linalg.inv(0.5 * (h + h.T))
+
+
+def _bfgs(obs: Observer, u: jax.Array, q0: jax.Array, hinv0: jax.Array, solver: BFGSSolver):
+    args = (obs.model, obs.basis, face_controls(obs.model, full_controls(u)))
+    dtype = q0.dtype
+    grad = jax.grad(reduced_energy)
+    eye = jnp.eye(q0.shape[0], dtype=dtype)
+
+    def energy(z):
+        return reduced_energy(z, args)
+
+    def cond(c):
+        _, _, _, k, size = c
+        return (k < solver.iterations) & (size > solver.tol)
+
+    def body(c):
+        q, g, hinv, k, _ = c
+        d = backtrack(energy, q, hinv @ g)
+        qn = q - d
+        gn = grad(qn, args)
+        s, y = -d, gn - g
+        sy = s @ y
+        ok = sy > 1e-10 * jnp.linalg.norm(s) * jnp.linalg.norm(y)
+        rho = jnp.where(ok, 1.0 / jnp.where(ok, sy, 1.0), 0.0)
+        v = eye - rho * jnp.outer(s, y)
+        hn = jnp.where(ok, v @ hinv @ v.T + rho * jnp.outer(s, s), hinv)
+        return qn, gn, hn, k + 1, jnp.max(jnp.abs(d))
+
+    init = (q0, grad(q0, args), hinv0.astype(dtype), jnp.zeros((), jnp.int32),
+            jnp.full((), jnp.inf, dtype))
+    q, _, hinv, k, size = jax.lax.while_loop(cond, body, init)
+    return q, hinv, size, k
+
+
+def equilibrium_bfgs(obs: Observer, kinv: jax.Array, u: jax.Array,
+                     solver: BFGSSolver = DEFAULT_SOLVER,
+                     q0: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """``(q (r,), last update size () m)``: the reduced equilibrium of fitted controls ``u``
+    by BFGS started at ``q0`` (default 0) with inverse Hessian ``kinv``. Traceable."""
+    dtype = obs.basis.origin.dtype
+    q0 = jnp.zeros(obs.basis.rank, dtype) if q0 is None else q0.astype(dtype)
+    q, _, size, _ = _bfgs(obs, u.astype(dtype), q0, kinv, solver)
+    return q, size
+
+
+def observe_bfgs(obs: Observer, kinv: jax.Array, u: jax.Array, pose: jax.Array,
+                 solver: BFGSSolver = DEFAULT_SOLVER) -> tuple[jax.Array, jax.Array]:
+    """``(uv (n, 2) px, last update size)``: :func:`facejax.fit.observe.observe` with the
+    BFGS equilibrium. Traceable."""
+    q, size = equilibrium_bfgs(obs, kinv, u, solver)
+    return project_points(obs, pose, points_3d(obs, u, q)), size
+
+
+@eqx.filter_jit
+def points_batch(obs: Observer, kinv: jax.Array, u: jax.Array,
+                 solver: BFGSSolver = DEFAULT_SOLVER):
+    """``(points (B, n, 3) m, update sizes (B,), iterations (B,))``: the face-frame feature
+    points at the equilibria of controls ``u`` (B, NFIT), each solved from the neutral face —
+    the generator's one jitted solve (the head pose only enters the projection).
+
+    The samples are solved one after the other (``lax.map``), not vmapped: XLA:CPU (jax 0.10.2)
+    hung, spinning, on a vmap of two of these BFGS loops (chunk 36 of configs/transducer.toml,
+    reproducible beyond ~20 iterations), while each alone finishes in a second."""
+    dtype = obs.basis.origin.dtype
+    q0 = jnp.zeros(obs.basis.rank, dtype)
+
+    def one(a):
+        a = a.astype(dtype)
+        q, _, size, k = _bfgs(obs, a, q0, kinv, solver)
+        return points_3d(obs, a, q), size, k
+
+    return jax.lax.map(one, u)
+
+
+@eqx.filter_jit
+def project_batch(obs: Observer, pose: jax.Array, points: jax.Array) -> jax.Array:
+    """(B, n, 2) px: face-frame ``points`` (B, n, 3) seen at head poses ``pose`` (B, 6)."""
+    return jax.vmap(lambda p, x: project_points(obs, p, x))(pose, points)
+
+
+def observe_clip(obs: Observer, kinv: jax.Array, u: jax.Array, pose: jax.Array,
+                 solver: BFGSSolver = DEFAULT_SOLVER, warm: bool = True):
+    """``(uv (T, n, 2) px, update sizes (T,), iterations (T,))`` of a clip's controls ``u``
+    (T, NFIT) and poses ``pose`` (T, 6): each frame's BFGS starts from the previous frame's
+    solution and inverse Hessian when ``warm`` (consecutive frames close in control space),
+    from 0 and ``kinv`` otherwise. Traceable."""
+    dtype = obs.basis.origin.dtype
+    q0 = jnp.zeros(obs.basis.rank, dtype)
+    kinv = kinv.astype(dtype)
+
+    def frame(carry, x):
+        q, hinv = carry
+        a, p = x
+        a = a.astype(dtype)
+        q, hinv, size, k = _bfgs(obs, a, q, hinv, solver)
+        uv = project_points(obs, p.astype(dtype), points_3d(obs, a, q))
+        carry = (q, hinv) if warm else (q0, kinv)
+        return carry, (uv, size, k)
+
+    _, (uv, size, k) = jax.lax.scan(frame, (q0, kinv), (u, pose))
+    return uv, size, k
+
+
+@eqx.filter_jit
+def observe_clips(obs: Observer, kinv: jax.Array, u: jax.Array, pose: jax.Array,
+                  solver: BFGSSolver = DEFAULT_SOLVER, warm: bool = True):
+    """:func:`observe_clip` of a batch of clips ``u`` (B, T, NFIT), ``pose`` (B, T, 6): the
+    generator's one jitted batch function (clips one after the other, see
+    :func:`points_batch`)."""
+    return jax.lax.map(lambda ap: observe_clip(obs, kinv, ap[0], ap[1], solver, warm), (u, pose))
