@@ -1,0 +1,79 @@
+"""Transducer vs gradient vs hybrid fitting, in and out of the training distribution (issue 6).
+
+    python experiments/compare_transducer.py --out DIR
+        [--config configs/transducer_vs_gradient.toml] [--transducer DIR] [--frames N]
+        [--samples N] [--conditions a,b,...] [--force]
+
+Trains the config's transducer (``[transducer]``; or uses ``--transducer`` / ``fit.transducer``,
+a trained folder), then on each condition — in_distribution, unseen_au_pairs, other_face,
+wide_pose, more_noise (:mod:`facejax.transducer.compare`) — scores the transducer, the gradient
+fit (``[fit]``, :func:`facejax.fit.frame.fit_frames`) and the hybrid (the transducer's
+prediction as the fit's initial guess) on ``--frames`` synthetic clip frames with ground truth,
+and the transducer alone on ``--samples`` more. Writes into ``--out`` (atomically):
+``comparison.csv``, ``comparison.md`` (the table and who wins where), ``comparison.png``,
+``summary.json``, the transducer (``transducer/``, when trained here) and ``config.toml``.
+The same runs as ``facejax run configs/transducer_vs_gradient.toml`` (kind ``compare``, with
+the default frames and samples).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from facejax.xla_flags import set_xla_cpu_flags
+
+set_xla_cpu_flags()  # before jax is imported
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "transducer_vs_gradient.toml"
+
+
+def main(argv=None) -> int:
+    import warnings
+
+    warnings.filterwarnings("ignore", message=".*[Jj][Aa][Xx]opt.*")
+    from rich.console import Console
+
+    from facejax.atomic import atomic_path, write_json, write_text
+    from facejax.commands.common import check_out, progress
+    from facejax.config import apply_overrides, config_to_dict, dump_toml, load_config
+    from facejax.errors import FacejaxError
+    from facejax.transducer.compare import CONDITIONS, CompareSettings, compare_into
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True, metavar="DIR")
+    ap.add_argument("--config", default=str(DEFAULT_CONFIG), metavar="FILE")
+    ap.add_argument("--transducer", metavar="DIR", help="a trained transducer folder")
+    ap.add_argument("--frames", type=int, default=CompareSettings.frames,
+                    help="fitted frames per condition")
+    ap.add_argument("--samples", type=int, default=CompareSettings.samples,
+                    help="extra transducer-only frames per condition")
+    ap.add_argument("--conditions", default=",".join(CONDITIONS))
+    ap.add_argument("--force", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load_config(args.config)
+        if args.transducer:
+            cfg = apply_overrides(cfg, {"fit.transducer": args.transducer}, "--transducer")
+        settings = CompareSettings(frames=args.frames, samples=args.samples,
+                                   conditions=tuple(c for c in args.conditions.split(",") if c))
+        out = Path(args.out)
+        check_out(out, args.force)
+        console = Console(stderr=True)
+        with progress(console) as prog, atomic_path(out) as tmp:
+            tmp.mkdir(parents=True)
+            m = compare_into(tmp, cfg, prog, settings)
+            write_text(tmp / "config.toml", dump_toml(cfg))
+            write_json(tmp / "config.json", config_to_dict(cfg))
+    except FacejaxError as err:
+        print(f"compare_transducer: error: {err}", file=sys.stderr)
+        return 2
+    print((out / "comparison.md").read_text())
+    print(f"ratio transducer/gradient RMSE: in {m.get('rmse_ratio_in_distribution')}, "
+          f"out {m.get('rmse_ratio_out_of_distribution')}; results: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
