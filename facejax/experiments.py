@@ -681,6 +681,10 @@ def kind_fit(cfg: Config, out: Path, progress) -> dict:
     if cfg.experiment.input is not None:
         inp = _path("experiment.input", cfg.experiment.input,
                     "a video, features folder or features.csv", "fit")
+    elif cfg.experiment.timeline is None and cfg.experiment.expression is None:
+        raise FacejaxError("experiment.input: expected a video, features folder or features.csv "
+                           "(or experiment.expression / experiment.timeline to synthesize a "
+                           "clip) for the fit kind, got none")
     else:
         kind_synth(cfg, out / "clip", progress)
         feats = _track_video(out / "clip" / "video.mp4", out / "tracking", progress)

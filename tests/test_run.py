@@ -83,8 +83,6 @@ def test_failed_run_leaves_nothing(tmp_path, fake_kind):
 
 @pytest.mark.parametrize("text, message", [
     ("", "c.toml: experiment.command: expected what to run (compare, fit, neck_fit, "),
-    ('[experiment]\ncommand = "fit"\n',
-     "c.toml: experiment.command: the kind 'fit' is not available yet; it comes with inverse"),
     ('[experiment]\ncommand = "train"\n', "the kind 'train' is not available yet"),
     ('[experiment]\ncommand = "simulat"\n', "c.toml:experiment.command: expected one of"),
     ('[experiment]\ncommand = "simulate"\n[sweep]\n"video.fpx" = [1]\n',
@@ -118,7 +116,7 @@ def test_bad_set_and_missing_file(tmp_path, capsys):
 
 
 def test_kinds_registry_and_error_messages():
-    for name in ("simulate", "synth", "track", "neck_simulate", "neck_fit"):
+    for name in ("simulate", "synth", "track", "fit", "neck_simulate", "neck_fit"):
         assert callable(X.KINDS[name]), name
     assert set(X.KINDS) | set(X.PLANNED) == set(C.COMMANDS)
     with pytest.raises(FacejaxError, match="the kind 'compare' is not available yet"):
@@ -235,6 +233,10 @@ def test_input_errors_name_the_key(tmp_path, capsys):
     cfg = write(tmp_path, "t.toml", '[experiment]\ncommand = "neck_fit"\ninput = "nope.csv"\n')
     assert main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
     assert "experiment.input: nope.csv: no such file" in capsys.readouterr().err
+    cfg = write(tmp_path, "t.toml", '[experiment]\ncommand = "fit"\n')
+    assert main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    assert "experiment.input: expected a video, features folder or features.csv (or " in (
+        capsys.readouterr().err)
     cfg = write(tmp_path, "t.toml", '[experiment]\ncommand = "simulate"\n')
     assert main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
     assert ("experiment.expression: expected an expression or experiment.timeline for the "
