@@ -432,13 +432,14 @@ def plot(path, rows, settings, dpi: int = 130) -> None:
                 continue
             v = [_get(rows, c, m, key) for c in conds]
             v = [np.nan if a is None else a for a in v]
-            ax.bar(x + (j - (len(methods) - 1) / 2) * width, v, width, label=m)
+            ax.bar(x + (j - (len(methods) - 1) / 2) * width, v, width, label=m,
+                   color=f"C{j}")
         ax.set_xticks(x, conds, rotation=25, ha="right", fontsize=8)
         ax.set_title(label, fontsize=10)
         if log:
             ax.set_yscale("log")
         ax.grid(alpha=0.3, axis="y")
-    axes[0].legend(fontsize=8)
+    axes[1].legend(fontsize=8)  # the panel with every method (truth: the noise floor)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, facecolor="white")
     plt.close(fig)
