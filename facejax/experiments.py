@@ -52,8 +52,7 @@ Kind = Callable[[Config, Path, Any], dict]
 
 KINDS: dict[str, Kind] = {}
 # Kinds other issues register: the name, and who provides it (for the error until they do).
-PLANNED = {"train": "the transducer (facejax.transducer)",
-           "compare": "the transducer (facejax.transducer)"}
+PLANNED: dict[str, str] = {}  # kinds another issue will provide: name -> who (for the error)
 SWEEP_SUFFIX = ".sweep-part"
 
 
@@ -131,6 +130,8 @@ def _package_version(name: str) -> str | None:
 
 def kind_of(cfg: Config, source: str = "config") -> Kind:
     """The registered function of ``cfg.experiment.command`` (a one-line error otherwise)."""
+    import facejax.commands.transducer  # noqa: F401  (registers the train and compare kinds)
+
     name = cfg.experiment.command
     if name is None:
         raise FacejaxError(f"{source}: experiment.command: expected what to run ("

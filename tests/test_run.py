@@ -83,7 +83,6 @@ def test_failed_run_leaves_nothing(tmp_path, fake_kind):
 
 @pytest.mark.parametrize("text, message", [
     ("", "c.toml: experiment.command: expected what to run (compare, fit, neck_fit, "),
-    ('[experiment]\ncommand = "train"\n', "the kind 'train' is not available yet"),
     ('[experiment]\ncommand = "simulat"\n', "c.toml:experiment.command: expected one of"),
     ('[experiment]\ncommand = "simulate"\n[sweep]\n"video.fpx" = [1]\n',
      "c.toml:sweep.video.fpx: expected a dotted config key such as 'video.fps' (section.key), "
@@ -118,9 +117,9 @@ def test_bad_set_and_missing_file(tmp_path, capsys):
 def test_kinds_registry_and_error_messages():
     for name in ("simulate", "synth", "track", "fit", "neck_simulate", "neck_fit"):
         assert callable(X.KINDS[name]), name
+    # every command of the schema is a registered kind (train and compare register on use)
+    assert callable(X.kind_of(C.config_from_dict({"experiment": {"command": "compare"}})))
     assert set(X.KINDS) | set(X.PLANNED) == set(C.COMMANDS)
-    with pytest.raises(FacejaxError, match="the kind 'compare' is not available yet"):
-        X.kind_of(C.config_from_dict({"experiment": {"command": "compare"}}))
 
 
 def test_sweep_schema_round_trip():
