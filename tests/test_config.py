@@ -445,7 +445,7 @@ def test_cli_show_defaults(capsys):
     assert "# Loop level of the generic face" in out
     assert main(["config", "show", "--plain"]) == 0
     plain = capsys.readouterr().out
-    assert "#" not in plain and tomllib.loads(plain)["fit"]["solver"] == "levenberg_marquardt"
+    assert "#" not in plain and tomllib.loads(plain)["fit"]["solver"] == "lbfgsb"
 
 
 def test_cli_show_file_json_and_set(tmp_path, capsys):
