@@ -6,8 +6,8 @@ unknown sections and keys, wrong types and out-of-range values are a
 :class:`~facejax.errors.FacejaxError` whose one line says where and what,
 ``FILE:section.key: expected X, got Y``, e.g.::
 
-    cfg.toml:fit.solver: expected one of levenberg_marquardt, gauss_newton, bfgs, lbfgsb,
-    projected_gradient, got 'adam'
+    cfg.toml:fit.solver: expected one of box_gauss_newton, levenberg_marquardt, gauss_newton,
+    bfgs, lbfgsb, projected_gradient, got 'adam'
 
 Types: integers are accepted where a number is expected (and stored as floats), booleans are
 never numbers, numbers must be finite, lists are checked element by element (and stored as
@@ -135,22 +135,24 @@ default)::
 
     # Inverse fitting of controls to features (facejax fit).
     [fit]
-    mode = "frame"              # frame (quasi-static per frame) or sequence (dynamic)
-    method = "gradient"         # gradient, transducer or hybrid (network, then gradient)
-    solver = "lbfgsb"           # lbfgsb, projected_gradient, levenberg_marquardt, ...
-    max_steps = 60              # solver iterations per frame (or per sequence)
-    tol = 1e-05                 # solver tolerance (relative)
-    l2_weight = 0.001           # L2 regularisation of the activations
-    sparsity_weight = 0.001     # sparsity (L1-like) regularisation of the activations
-    symmetry_weight = 0.0       # left/right symmetry prior
-    temporal_weight = 0.01      # temporal smoothness between frames
-    pose = "joint"              # head pose: joint (estimated) or given (head_pose.csv)
-    warm_start = true           # start each frame from the previous frame's solution
-    batch_frames = 1            # frames solved together with vmap
-    checkpoint = true           # sequence mode: gradient checkpointing of the rollout
-    uncertainty = true          # per-control standard deviations (Gauss-Newton Hessian)
-    # level = <none>            # Loop level used inside the fit (none: face.level)
-    # transducer = <none>       # trained transducer folder (method transducer, hybrid)
+    mode = "frame"                  # frame (quasi-static per frame) or sequence (dynamic)
+    method = "gradient"             # gradient, transducer or hybrid (network, then gradient)
+    solver = "box_gauss_newton"     # box_gauss_newton, levenberg_marquardt, lbfgsb, ...
+    max_steps = 8                   # solver iterations per frame
+    sequence_steps = 60             # sequence mode: LBFGSB iterations over the whole clip
+    tol = 1e-05                     # solver tolerance (relative)
+    kkt_tol = 0.2                   # converged: projected gradient below (px² per unit)
+    l2_weight = 0.001               # L2 regularisation of the activations
+    sparsity_weight = 0.001         # sparsity (L1-like) regularisation of the activations
+    symmetry_weight = 0.0           # left/right symmetry prior
+    temporal_weight = 0.01          # temporal smoothness between frames
+    pose = "joint"                  # head pose: joint (estimated) or given (head_pose.csv)
+    warm_start = true               # start each frame from the previous frame's solution
+    batch_frames = 1                # frames solved together with vmap
+    checkpoint = true               # sequence mode: gradient checkpointing of the rollout
+    uncertainty = true              # per-control standard deviations (Gauss-Newton Hessian)
+    # level = <none>                # Loop level used inside the fit (none: face.level)
+    # transducer = <none>           # trained transducer folder (method transducer, hybrid)
 
     # The learned baseline: an MLP from features to controls (facejax transducer).
     [transducer]
@@ -224,7 +226,8 @@ from facejax.errors import FacejaxError
 DEFAULT_LEVEL = 1  # facejax.mesh.generic.DEFAULT_LEVEL
 MIN_LEVEL, MAX_LEVEL = 0, 3  # facejax.commands.face
 EXPRESSIONS = ("neutral", "happiness", "sadness", "surprise", "fear", "anger", "disgust")
-FIT_SOLVERS = ("levenberg_marquardt", "gauss_newton", "bfgs", "lbfgsb", "projected_gradient")
+FIT_SOLVERS = ("box_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs", "lbfgsb",
+               "projected_gradient")
 COMMANDS = ("simulate", "synth", "track", "fit", "train", "compare", "neck_simulate", "neck_fit")
 SUFFIXES = (".toml", ".yaml", ".yml", ".json")
 
@@ -705,12 +708,15 @@ class FitConfig(Section):
         "frame", "frame (quasi-static per frame) or sequence (dynamic)")
     method: Literal["gradient", "transducer", "hybrid"] = _f(
         "gradient", "gradient, transducer or hybrid (network, then gradient)")
-    solver: Literal["levenberg_marquardt", "gauss_newton", "bfgs", "lbfgsb",
-                    "projected_gradient"] = _f(
-        "lbfgsb", "lbfgsb, projected_gradient, levenberg_marquardt, ...")
-    max_steps: int = _f(60, "solver iterations per frame (or per sequence)",
-                        Interval(1, 10**6))
+    solver: Literal["box_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs",
+                    "lbfgsb", "projected_gradient"] = _f(
+        "box_gauss_newton", "box_gauss_newton, levenberg_marquardt, lbfgsb, ...")
+    max_steps: int = _f(8, "solver iterations per frame", Interval(1, 10**6))
+    sequence_steps: int = _f(60, "sequence mode: LBFGSB iterations over the whole clip",
+                             Interval(1, 10**6))
     tol: float = _f(1e-5, "solver tolerance (relative)", POSITIVE)
+    kkt_tol: float = _f(0.2, "converged: projected gradient below (px² per unit)",
+                        POSITIVE)
     l2_weight: float = _f(1e-3, "L2 regularisation of the activations", NONNEGATIVE)
     sparsity_weight: float = _f(1e-3, "sparsity (L1-like) regularisation of the activations",
                                 NONNEGATIVE)

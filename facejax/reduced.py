@@ -13,8 +13,9 @@ orthonormal basis of tissue displacements, and ``carry`` moves every column rigi
 bone by the jaw and eyelid controls (so a basis vector learned with the jaw closed stays valid
 as the jaw opens: the subspace is co-rotational with the mandible). ``q`` minimises the full
 potential energy Π(x(q, c); c) — the same tissue, muscle, contact and gravity energies, only
-restricted — by dense Newton in r ≈ 60–100 unknowns, back-tracked on the energy, and is
-differentiated by the implicit function theorem (one r×r solve per tangent).
+restricted — by BFGS in r ≈ 60–100 unknowns started from an r×r inverse Hessian (the neutral
+one, or :func:`tangent_stiffness_inv` at a nearby state), back-tracked on the energy, and is
+differentiated by the implicit function theorem (one small CG solve per tangent).
 
 The basis comes from full-model snapshots (:func:`build_basis`): the static response of every
 control alone at full strength, the six basic expressions, jaw and lid positions, and the
@@ -96,14 +97,15 @@ def reduced_energy(q: jax.Array, args) -> jax.Array:
 
 
 class ReducedSolver(eqx.Module):
-    """Chord Newton on the reduced energy (the neutral Hessian, back-tracked on the energy): at
+    """BFGS on the reduced energy from ``rb.stiffness_inv``, back-tracked on the energy: at
     most ``newton_steps`` updates, stopping when an update is below ``tol`` metres; tangents
     solve with the Hessian at the solution by CG (``cg_steps``, relative ``cg_rtol``)
-    preconditioned by the neutral Hessian."""
+    preconditioned by ``rb.stiffness_inv``."""
 
-    # Measured on level 0 (happiness 0.7 from neutral): 30 chord steps at 0.1 µm left the
-    # energy unconverged enough that finite differences of the fit's cost disagreed with its
-    # gradient by up to 70 %; 100 steps at 1 nm and 30 CG steps agree to float32 noise.
+    # Measured on level 0, happiness 0.8 from neutral with the neutral matrix: 40 BFGS
+    # updates (~0.25 s) reach ‖∂Π/∂q‖ = 6e-6 N, float32's floor; from a nearby state with
+    # its tangent stiffness, 4–5. A fixed (chord) matrix stalled at 1e-2 N after 200 steps,
+    # and finite differences of the fit's cost then disagreed with its gradient.
     newton_steps: int = 100
     tol: float = 1e-9
     cg_steps: int = 30
@@ -114,24 +116,43 @@ def _hessian(q, args):
     return jax.jacfwd(jax.grad(reduced_energy))(q, args)
 
 
-def _newton_solve(args, q0, solver: ReducedSolver):
+def bfgs_equilibrium(args, q0: jax.Array, hinv0: jax.Array, max_steps: int, tol):
+    """``(q, inverse Hessian estimate, last update size, updates)``: BFGS on
+    :func:`reduced_energy` (``args = (model, rb, controls)``) from ``q0`` with the initial
+    inverse Hessian ``hinv0`` (r, r), each step back-tracked on the energy, until an update is
+    below ``tol`` m or after ``max_steps``. With ``hinv0`` exact the first step is Newton's;
+    the rank-2 updates learn how the state's stiffness differs from it. Not differentiated:
+    :func:`solve_reduced` differentiates the solution implicitly."""
     grad = jax.grad(reduced_energy)
+    eye = jnp.eye(q0.shape[0], dtype=q0.dtype)
+
+    def cond(c):
+        return (c[3] < max_steps) & (c[4] > tol)
+
+    def body(c):
+        q, g, hinv, k, _ = c
+        d = backtrack(lambda z: reduced_energy(z, args), q, hinv @ g)
+        qn = q - d
+        gn = grad(qn, args)
+        s, y = -d, gn - g
+        sy = s @ y
+        ok = sy > 1e-10 * jnp.linalg.norm(s) * jnp.linalg.norm(y)  # curvature condition
+        rho = jnp.where(ok, 1.0 / jnp.where(ok, sy, 1.0), 0.0)
+        v = eye - rho * jnp.outer(s, y)
+        hinv = jnp.where(ok, v @ hinv @ v.T + rho * jnp.outer(s, s), hinv)
+        return qn, gn, hinv, k + 1, jnp.max(jnp.abs(d))
+
+    init = (q0, grad(q0, args), hinv0.astype(q0.dtype), jnp.zeros((), jnp.int32),
+            jnp.full((), jnp.inf, q0.dtype))
+    q, _, hinv, k, size = jax.lax.while_loop(cond, body, init)
+    return q, hinv, size, k
+
+
+def _newton_solve(args, q0, solver: ReducedSolver):
     rb = args[1]
     floor = 16 * jnp.finfo(q0.dtype).eps * jnp.max(jnp.abs(rb.origin))
     tol = jnp.maximum(solver.tol, floor)
-
-    def cond(c):
-        _, k, size = c
-        return (k < solver.newton_steps) & (size > tol)
-
-    def body(c):
-        q, k, _ = c
-        dq = rb.stiffness_inv @ grad(q, args)
-        dq = backtrack(lambda z: reduced_energy(z, args), q, dq)
-        return q - dq, k + 1, jnp.max(jnp.abs(dq))
-
-    init = (q0, jnp.zeros((), jnp.int32), jnp.full((), jnp.inf, q0.dtype))
-    return jax.lax.while_loop(cond, body, init)[0]
+    return bfgs_equilibrium(args, q0, rb.stiffness_inv, solver.newton_steps, tol)[0]
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(2,))
@@ -172,6 +193,27 @@ def solve_reduced(model: FaceModel, rb: ReducedBasis, controls: Controls,
     q0 = jnp.zeros(rb.rank, rb.origin.dtype) if q0 is None else q0
     solver = ReducedSolver() if solver is None else solver
     return _root((model, rb, controls), jax.lax.stop_gradient(q0), solver)
+
+
+def tangent_stiffness_inv(model: FaceModel, rb: ReducedBasis, controls: Controls,
+                          q: jax.Array) -> jax.Array:
+    """(r, r) m/N: the inverse reduced Hessian at ``(controls, q)``, made positive definite.
+
+    The chord iterations of :func:`solve_reduced` converge at the rate ‖I − K₀⁻¹K‖, so the
+    neutral matrix (``rb.stiffness_inv``) is poor once expressions stiffen the biphasic
+    tissue (measured on level 0: happiness 0.8 from neutral stalls at ‖∂Π/∂q‖ ≈ 1e-2 N after
+    200 steps), while the Hessian at a nearby state converges in 4–5 steps. Fitting refreshes
+    it at each frame's warm start: ``eqx.tree_at(lambda b: b.stiffness_inv, rb, ...)``.
+    Eigenvalues below 1e-3 of the largest are raised to it (a descent direction even where
+    active muscles soften the energy). r Hessian–vector products (~0.6 s on level 0).
+    """
+    h = _hessian(q, (model, rb, controls))
+    h = 0.5 * (h + h.T)
+    w, v = jnp.linalg.eigh(h)
+    return (v / jnp.maximum(w, 1e-3 * w[-1])) @ v.T
+
+
+_solve_jit = eqx.filter_jit(solve_reduced)
 
 
 def coarse_space(rb: ReducedBasis) -> tuple[jax.Array, jax.Array]:
@@ -313,10 +355,9 @@ def subspace_error(model: FaceModel, rb: ReducedBasis, controls: np.ndarray,
     from facejax.controls import face_controls
 
     out = []
-    solve = eqx.filter_jit(solve_reduced)
     for u in controls:
         c = face_controls(model, jnp.asarray(u, model.rest.dtype))
-        xr = positions(model, rb, c, solve(model, rb, c))
+        xr = positions(model, rb, c, _solve_jit(model, rb, c))
         xf = equilibrium(model, c).x
         out.append(float(jnp.max(tf.safe_norm(xr[vertices] - xf[vertices]))))
     return np.asarray(out)

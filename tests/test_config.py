@@ -114,8 +114,8 @@ def test_no_jax_import():
 
 @pytest.mark.parametrize(("data", "message"), [
     ({"fit": {"solver": "adam"}},
-     "cfg.toml:fit.solver: expected one of levenberg_marquardt, gauss_newton, bfgs, lbfgsb, "
-     "projected_gradient, got 'adam'"),
+     "cfg.toml:fit.solver: expected one of box_gauss_newton, levenberg_marquardt, gauss_newton, "
+     "bfgs, lbfgsb, projected_gradient, got 'adam'"),
     ({"fit": {"slover": "bfgs"}}, "cfg.toml:fit.slover: expected a key of [fit] ("),
     ({"fitt": {}}, "cfg.toml:fitt: expected a section (experiment, face, "),
     ({"fit": 3}, "cfg.toml:fit: expected a table of [fit] keys, got 3"),
@@ -445,7 +445,7 @@ def test_cli_show_defaults(capsys):
     assert "# Loop level of the generic face" in out
     assert main(["config", "show", "--plain"]) == 0
     plain = capsys.readouterr().out
-    assert "#" not in plain and tomllib.loads(plain)["fit"]["solver"] == "lbfgsb"
+    assert "#" not in plain and tomllib.loads(plain)["fit"]["solver"] == "box_gauss_newton"
 
 
 def test_cli_show_file_json_and_set(tmp_path, capsys):
@@ -466,8 +466,9 @@ def test_cli_show_errors(tmp_path, capsys):
     p = write(tmp_path, "c.toml", '[fit]\nsolver = "adam"\n')
     assert main(["config", "show", str(p)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err == (f"facejax config: error: {p}:fit.solver: expected one of levenberg_marquardt, "
-                   "gauss_newton, bfgs, lbfgsb, projected_gradient, got 'adam'")
+    assert err == (f"facejax config: error: {p}:fit.solver: expected one of box_gauss_newton, "
+                   "levenberg_marquardt, gauss_newton, bfgs, lbfgsb, projected_gradient, got "
+                   "'adam'")
     assert main(["config", "show", "--set", "neck.dt=1"]) == 2
     assert "--set:neck.dt: expected a number in (0, 0.01], got 1" in capsys.readouterr().err
     assert main(["config", "show", str(tmp_path / "none.toml")]) == 2

@@ -2,6 +2,7 @@
 
 import json
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -68,10 +69,39 @@ def test_reduced_equilibrium_gradient_matches_finite_differences(patch_model):
 
     s0, h = 1.3, 1e-4
     fd = (objective(s0 + h) - objective(s0 - h)) / (2 * h)
-    # The chord solve stalls at a force residual of ~1e-7 N (rounding in its back-tracking),
-    # which limits the finite difference itself to a few 1e-4.
+    # The solve's force residual (~1e-7 N, rounding in its back-tracking) limits the finite
+    # difference itself to a few 1e-4.
     assert float(jax.grad(objective)(s0)) == pytest.approx(float(fd), rel=1e-3)
     assert float(jax.jvp(objective, (s0,), (1.0,))[1]) == pytest.approx(float(fd), rel=1e-3)
+
+
+def test_tangent_stiffness_speeds_up_a_warm_started_solve(patch_model):
+    rb, _ = _patch_basis(patch_model)
+    tight = R.ReducedSolver(newton_steps=200, tol=1e-13)
+    near_c = Controls.zeros(patch_model).replace(external=_load(patch_model, 1.8))
+    c = Controls.zeros(patch_model).replace(external=_load(patch_model, 2.0))
+    q_near = R.solve_reduced(patch_model, rb, near_c, solver=tight)
+    kinv = R.tangent_stiffness_inv(patch_model, rb, near_c, q_near)
+    h = jax.hessian(R.reduced_energy)(q_near, (patch_model, rb, near_c))
+    assert np.allclose(np.asarray(kinv @ h), np.eye(rb.rank), atol=1e-6)
+    # The next state of a sequence, warm-started from this one: with this state's stiffness
+    # 6 steps reach 1e-9 N; with the neutral one, 2e-5 N (measured 4e-10 vs 2e-5).
+    local = eqx.tree_at(lambda b: b.stiffness_inv, rb, kinv)
+    six = R.ReducedSolver(newton_steps=6, tol=0.0)
+    q_local = R.solve_reduced(patch_model, local, c, q_near, six)
+    q_neutral = R.solve_reduced(patch_model, rb, c, q_near, six)
+    assert float(R.stationarity(patch_model, local, c, q_local)) < 1e-8
+    assert float(R.stationarity(patch_model, rb, c, q_neutral)) > 1e-6
+    assert np.allclose(q_local, R.solve_reduced(patch_model, rb, c, solver=tight), atol=1e-9)
+
+
+def test_coarse_preconditioner_leaves_the_full_equilibrium_unchanged(patch_model):
+    rb, tight = _patch_basis(patch_model)
+    c = Controls.zeros(patch_model).replace(external=_load(patch_model, 2.0))
+    plain = equilibrium(patch_model, c, x0=rb.origin, solver=tight).x
+    two_level = equilibrium(patch_model, c, x0=rb.origin, solver=tight,
+                            coarse=R.coarse_space(rb)).x
+    assert float(jnp.max(jnp.abs(two_level - plain))) < 1e-8
 
 
 def test_uncarry_inverts_carry_with_jaw_and_lids():

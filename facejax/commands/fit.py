@@ -58,7 +58,7 @@ def register(subparsers) -> None:
                         "clip's excitations through the dynamic rollout (activation dynamics "
                         "and tissue lag modelled)")
     p.add_argument("--solver", choices=SOLVERS, default=None,
-                   help="optimiser (default: the config's, else lbfgsb)")
+                   help="optimiser (default: the config's, else box_gauss_newton)")
     p.add_argument("--method", choices=("gradient", "transducer", "hybrid"), default=None,
                    help="gradient (default), transducer (the learned network) or hybrid "
                         "(network prediction refined by gradient)")
@@ -95,6 +95,7 @@ def settings_from(args):
 
 def observer_for(face_spec: dict, camera, vertices, prog=None):
     """(built, Observer): the face's model, its reduced basis (cached) and the camera."""
+    import jax
     import jax.numpy as jnp
 
     from facejax.commands.face import build
@@ -112,6 +113,8 @@ def observer_for(face_spec: dict, camera, vertices, prog=None):
     if verts.max() >= b.face.nvert:
         raise FacejaxError(f"feature vertex {int(verts.max())} is beyond this face's "
                            f"{b.face.nvert} vertices (features tracked on another face?)")
+    dtype = b.model.rest.dtype  # the camera in the model's precision: one dtype in the fit
+    camera = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), camera)
     return b, Observer(b.model, rb, camera, jnp.asarray(verts))
 
 
@@ -296,11 +299,8 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
             feats = _track_video(inp, folder / "tracking", prog)
         else:
             feats = fio.read_features(inp)
-    if video is None and feats.source.parent.joinpath("features.json").is_file():
-        import json
-
-        v = json.loads(feats.source.parent.joinpath("features.json").read_text()).get("video")
-        video = Path(v) if v else None
+    if video is None and feats.video is not None and feats.video.is_file():
+        video = feats.video
     n = len(feats.uv) if args.max_frames is None else min(len(feats.uv), args.max_frames)
     if n < 1:
         raise FacejaxError("--max-frames must be at least 1")
@@ -345,7 +345,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
 
         task = prog.add_task("sequence fit through the rollout", total=None)
         seq = fit_sequence(obs, uv, conf, fit.pose, fit, feats.fps, settings,
-                           max_steps=settings.max_steps)
+                           max_steps=settings.sequence_steps)
         prog.update(task, total=1, completed=1)
         timings["sequence_s"] = seq.seconds
     t = time.perf_counter()
@@ -535,8 +535,8 @@ DEMO_TIMELINE = {"fps": 10, "duration": 0.8, "easing": "smooth", "keyframe": [
     {"time": 0.8, "expression": "happiness", "intensity": 0.8}]}
 
 
-def inverse_demo(folder: Path, prog, level: int = 0, size: int = 384, solver: str = "lbfgsb",
-                 max_steps: int = 40) -> dict:
+def inverse_demo(folder: Path, prog, level: int = 0, size: int = 384,
+                 solver: str = "box_gauss_newton", max_steps: int = 8) -> dict:
     """Synthesize a short smile with hidden truth (``clip/``), track it (``tracking/``), fit it
     (``fit/``); returns the fit's summary (recovered-vs-true errors in ``errors_vs_truth``)."""
     from facejax.commands.face import build

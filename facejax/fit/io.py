@@ -37,6 +37,7 @@ class Features:
     face: dict | None  # face spec of the tracker ({"level": N}, ...)
     source: Path
     clip_folder: Path | None  # a synth clip folder (with truth/) when known
+    video: Path | None = None  # the video the features came from, when known
 
 
 def _json(path: Path) -> dict:
@@ -49,11 +50,36 @@ def _json(path: Path) -> dict:
     return d
 
 
+def read_clip_features(folder: Path) -> Features:
+    """The noise-free features of a ``facejax synth`` clip folder: its projected ground-truth
+    points (``truth/landmarks2d.csv``, confidence 1), camera and head poses — what a perfect
+    tracker would report (accuracy studies, tests)."""
+    meta = io.read_clip_json(folder / "clip.json")
+    csv = folder / "truth" / "landmarks2d.csv"
+    table = io.read_tracks(csv)
+    keys = list(table.keys)
+    if sorted(keys) != list(range(len(meta.landmark_vertices))):
+        raise FacejaxError(f"{csv}: point ids must be 0..{len(meta.landmark_vertices) - 1} "
+                           f"(one per landmark vertex of {folder / 'clip.json'})")
+    if np.any(~np.isfinite(table.uv)):
+        raise FacejaxError(f"{csv}: every frame needs every point")
+    pose_path = folder / "truth" / "head_pose.csv"
+    pose = io.read_head_pose_csv(pose_path) if pose_path.is_file() else None
+    return Features(uv=table.uv, confidence=table.confidence,
+                    vertices=meta.landmark_vertices[keys], ids=np.asarray(keys),
+                    head_pose=pose, camera=io.read_camera_json(folder / "camera.json"),
+                    width=meta.width, height=meta.height, fps=meta.fps, face=meta.face,
+                    source=csv, clip_folder=folder, video=folder / "video.mp4")
+
+
 def read_features(path, face=None) -> Features:
-    """Features from a ``facejax track`` folder, its ``features.csv`` or a track file."""
+    """Features from a ``facejax track`` folder, its ``features.csv``, a track file, or a
+    ``facejax synth`` clip folder (its noise-free ground truth, :func:`read_clip_features`)."""
     p = Path(path)
     if not p.exists():
         raise FacejaxError(f"{p}: no such features folder or file")
+    if p.is_dir() and (p / "clip.json").is_file() and not (p / "features.csv").is_file():
+        return read_clip_features(p)
     folder = p if p.is_dir() else p.parent
     csv = folder / "features.csv" if p.is_dir() else p
     if not csv.is_file():
@@ -115,10 +141,11 @@ def read_features(path, face=None) -> Features:
     height = int(meta.get("height", camera.size[1] if camera is not None else 0))
     clip = meta.get("clip")
     clip_folder = Path(clip).parent if clip else None
+    video = Path(meta["video"]) if meta.get("video") else None
     return Features(uv=uv, confidence=conf, vertices=vertices, ids=np.asarray(keys),
                     head_pose=pose, camera=camera, width=width, height=height,
                     fps=float(meta.get("fps", 30.0)), face=meta.get("face"), source=csv,
-                    clip_folder=clip_folder)
+                    clip_folder=clip_folder, video=video)
 
 
 def check_camera(camera, width: int, height: int, where: str) -> None:

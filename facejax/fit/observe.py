@@ -19,7 +19,13 @@ import numpy as np
 
 from facejax.controls import CONTROL_NAMES, control_bounds, face_controls
 from facejax.face import FaceModel, skin_positions
-from facejax.reduced import ReducedBasis, ReducedSolver, positions, solve_reduced
+from facejax.reduced import (
+    ReducedBasis,
+    ReducedSolver,
+    positions,
+    solve_reduced,
+    tangent_stiffness_inv,
+)
 from facejax.vision.camera import Camera, posed_camera, project
 
 FIT_CONTROLS = tuple(n for n in CONTROL_NAMES if not n.startswith("gaze_"))
@@ -59,13 +65,29 @@ class Observer(eqx.Module):
 
 def equilibrium_q(obs: Observer, u: jax.Array, q0: jax.Array | None = None) -> jax.Array:
     """(r,) reduced coordinates of the face at static equilibrium for fitted controls ``u``."""
-    c = face_controls(obs.model, full_controls(u))
+    c = _controls(obs, u)
     return solve_reduced(obs.model, obs.basis, c, q0, obs.solver)
+
+
+def _controls(obs: Observer, u: jax.Array):
+    # In the model's precision whatever the caller's (a float64 optimiser on a float32 face).
+    return face_controls(obs.model, full_controls(u.astype(obs.basis.origin.dtype)))
+
+
+@eqx.filter_jit
+def linearized_at(obs: Observer, u: jax.Array, q: jax.Array) -> Observer:
+    """``obs`` whose reduced solves use the tangent stiffness at ``(u, q)`` as their Newton
+    matrix (:func:`facejax.reduced.tangent_stiffness_inv`): a few BFGS steps, instead of
+    dozens, for states near ``(u, q)`` — each fitted frame refreshes it at its warm start.
+    The solution, and so every observation, does not depend on it; only the cost does."""
+    c = _controls(obs, u)
+    k = tangent_stiffness_inv(obs.model, obs.basis, c, jax.lax.stop_gradient(q))
+    return eqx.tree_at(lambda o: o.basis.stiffness_inv, obs, jax.lax.stop_gradient(k))
 
 
 def points_3d(obs: Observer, u: jax.Array, q: jax.Array) -> jax.Array:
     """(n, 3) m: the feature points (face frame) at reduced coordinates ``q`` under ``u``."""
-    c = face_controls(obs.model, full_controls(u))
+    c = _controls(obs, u)
     return skin_positions(obs.model, positions(obs.model, obs.basis, c, q))[obs.vertices]
 
 
@@ -85,5 +107,5 @@ def observe(obs: Observer, u: jax.Array, pose: jax.Array,
 
 def skin(obs: Observer, u: jax.Array, q: jax.Array) -> jax.Array:
     """(nvert, 3) m: the whole skin surface at ``(u, q)`` (for resynthesis)."""
-    c = face_controls(obs.model, full_controls(u))
+    c = _controls(obs, u)
     return skin_positions(obs.model, positions(obs.model, obs.basis, c, q))

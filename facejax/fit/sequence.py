@@ -10,7 +10,8 @@ into errors on fast onsets. Here the whole clip is simulated and its excitation 
 
 backward Euler in the reduced coordinates (reduced mass M = Φᵀ M Φ, Rayleigh damping
 C = α M + τ K₀ with the neutral reduced stiffness K₀), each step solved by a fixed number of
-chord iterations with the step's constant Hessian ``M/dt² + C/dt + K₀`` — a fixed map, so the
+chord iterations with the constant matrix ``M/dt² + C/dt + K_k``, K_k the tangent stiffness at
+frame k's per-frame solution (near the rollout's state there) — a fixed map, so the
 gradient of the rollout is exact for the discrete model (reverse mode through ``lax.scan``, each
 step rematerialised by ``jax.checkpoint`` so memory grows with frames, not iterations). The
 excitations (frames × 38, in their bounds) minimise the summed per-frame cost of
@@ -35,6 +36,7 @@ from facejax.fit.observe import (
     Observer,
     fit_bounds,
     full_controls,
+    linearized_at,
     points_3d,
     project_points,
 )
@@ -46,7 +48,8 @@ STEP_CAP = 2e-3  # m, the largest chord update
 
 
 class ReducedDynamics(eqx.Module):
-    """Reduced mass M_r, damping C_r (r, r) and the inverse of the step's Hessian at ``dt``."""
+    """Reduced mass M_r, damping C_r (r, r) and the inverse of each step's Hessian at ``dt``:
+    ``step_inv`` (r, r) for every frame, or (nframe, r, r), one per frame."""
 
     mass: jax.Array
     damping: jax.Array
@@ -54,14 +57,22 @@ class ReducedDynamics(eqx.Module):
     dt: float = eqx.field(static=True)
 
 
-def reduced_dynamics(obs: Observer, dt: float) -> ReducedDynamics:
+def reduced_dynamics(obs: Observer, dt: float, stiffness_inv=None) -> ReducedDynamics:
+    """The reduced dynamics at frame step ``dt``. ``stiffness_inv`` (nframe, r, r): the
+    tangent stiffness inverse near each frame's state (e.g. at the per-frame fit's solutions,
+    :func:`facejax.reduced.tangent_stiffness_inv`) for the chord iterations; default the
+    neutral one for every frame. (With the neutral matrix the uncapped-by-line-search chord
+    map overshoots where expressions stiffen the tissue: a fast-onset clip's rollout went to
+    NaN.)"""
     model, rb = obs.model, obs.basis
     m = jnp.repeat(model.node_mass[:, None], 3, 1)[..., None]  # (nfree, 3, 1)
     mass = jnp.einsum("nkr,nks->rs", rb.basis * m, rb.basis)
     k0 = jnp.linalg.inv(rb.stiffness_inv)
     damping = model.mass_damping * mass + model.damping_time * k0
-    step = mass / dt**2 + damping / dt + k0
-    return ReducedDynamics(mass, damping, jnp.linalg.inv(0.5 * (step + step.T)), dt)
+    kinv = rb.stiffness_inv if stiffness_inv is None else jnp.asarray(stiffness_inv)
+    step = mass / dt**2 + damping / dt + jnp.linalg.inv(kinv)
+    return ReducedDynamics(mass, damping,
+                           jnp.linalg.inv(0.5 * (step + jnp.swapaxes(step, -1, -2))), dt)
 
 
 def _excite(model, a, e, dt):
@@ -71,8 +82,9 @@ def _excite(model, a, e, dt):
     return u - (u - a) * jnp.exp(-dt / tau)
 
 
-def step(obs: Observer, dyn: ReducedDynamics, carry, e):
-    """One frame: (q, q̇, a) → the next, for excitation ``e`` (NFIT,)."""
+def step(obs: Observer, dyn: ReducedDynamics, carry, e, step_inv):
+    """One frame: (q, q̇, a) → the next, for excitation ``e`` (NFIT,), with the chord matrix
+    ``step_inv`` (r, r)."""
     q, qd, a = carry
     model, dt = obs.model, dyn.dt
     nm = model.muscles.nmuscle
@@ -88,7 +100,7 @@ def step(obs: Observer, dyn: ReducedDynamics, carry, e):
         return inertia + dyn.damping @ dz / dt + grad(z, args)
 
     def chord(z, _):
-        dz = dyn.step_inv @ energy_grad(z)
+        dz = step_inv @ energy_grad(z)
         # A trust cap: far from the linearisation point a chord update can overshoot and, with
         # no back-tracking (it would make the map non-differentiable), run away.
         n = jnp.sqrt(jnp.sum(dz * dz) + 1e-30)
@@ -99,8 +111,10 @@ def step(obs: Observer, dyn: ReducedDynamics, carry, e):
 
 
 def _rollout(obs, dyn, carry0, excitations):
-    body = jax.checkpoint(lambda c, e: step(obs, dyn, c, e))
-    _, (qs, us) = jax.lax.scan(body, carry0, excitations)
+    n, r = excitations.shape[0], dyn.mass.shape[0]
+    step_inv = jnp.broadcast_to(dyn.step_inv, (n, r, r))
+    body = jax.checkpoint(lambda c, x: step(obs, dyn, c, *x))
+    _, (qs, us) = jax.lax.scan(body, carry0, (excitations, step_inv))
     return qs, us
 
 
@@ -146,14 +160,20 @@ def fit_sequence(obs: Observer, uv, confidence, poses, frame_fit, fps: float,
     settings = FitSettings() if settings is None else settings
     dtype = obs.basis.origin.dtype
     dt = 1.0 / fps
-    dyn = reduced_dynamics(obs, dt)
+    kinv = jnp.stack([linearized_at(obs, jnp.asarray(u, dtype), jnp.asarray(q, dtype)).basis
+                      .stiffness_inv for u, q in zip(frame_fit.u, frame_fit.q, strict=True)])
+    dyn = reduced_dynamics(obs, dt, kinv)
     nm = obs.model.muscles.nmuscle
     carry0 = (jnp.asarray(frame_fit.q[0], dtype), jnp.zeros(obs.basis.rank, dtype),
               jnp.asarray(frame_fit.u[0, :nm], dtype))
     lo, hi = (jnp.broadcast_to(jnp.asarray(b, dtype), (len(uv), NFIT)) for b in fit_bounds())
-    args = (obs, dyn, carry0, settings, jnp.asarray(uv, dtype), jnp.asarray(confidence, dtype),
+    args = (obs, dyn, carry0, jnp.asarray(uv, dtype), jnp.asarray(confidence, dtype),
             jnp.asarray(poses, dtype))
-    solver = jaxopt.LBFGSB(fun=sequence_cost, maxiter=max_steps, tol=settings.tol)
+
+    def cost(e, obs, dyn, carry0, *data):  # the settings are static: closed over, not traced
+        return sequence_cost(e, obs, dyn, carry0, settings, *data)
+
+    solver = jaxopt.LBFGSB(fun=cost, maxiter=max_steps, tol=settings.tol)
     run = eqx.filter_jit(lambda e0, *a: solver.run(e0, (lo, hi), *a))
     t = time.perf_counter()
     res = run(jnp.asarray(frame_fit.u, dtype), *args)

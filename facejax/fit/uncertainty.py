@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from facejax.fit.observe import FIT_CONTROLS, NFIT, Observer, observe
+from facejax.fit.observe import FIT_CONTROLS, NFIT, Observer, linearized_at, observe
 
 SIGMA_FLOOR_PX = 0.3
 RIDGE = 1e-6  # relative to the mean diagonal of F
@@ -52,18 +52,23 @@ def residual_sigma(uv_fit, target, weight, dof: int, floor: float = SIGMA_FLOOR_
     return float(max(np.sqrt(e2 / max(n, 1.0)), floor))
 
 
+@eqx.filter_jit
+def _at_solution(obs: Observer, u, pose, q, weight):
+    # The tangent stiffness at the solution makes each of the Jacobian's CG tangents ~1 step.
+    local = linearized_at(obs, u, q)
+    return fisher_information(local, u, pose, q, weight), observe(local, u, pose, q)[0]
+
+
 def frame_std(obs: Observer, fit, uv, confidence, floor: float = SIGMA_FLOOR_PX):
     """(std (nframe, NFIT), mean Fisher (NFIT + 6, NFIT + 6) per px², sigma (nframe,)) of a
     :class:`~facejax.fit.frame.FrameFit`."""
     dtype = obs.basis.origin.dtype
     stds, fishers, sigmas = [], [], []
-    project = eqx.filter_jit(lambda u, p, q: observe(obs, u, p, q)[0])
     for k in range(len(fit.u)):
         u, p, q = (jnp.asarray(a[k], dtype) for a in (fit.u, fit.pose, fit.q))
-        w = jnp.asarray(confidence[k], dtype)
-        f = np.asarray(fisher_information(obs, u, p, q, w), np.float64)
-        sigma = residual_sigma(np.asarray(project(u, p, q)), uv[k], confidence[k], NFIT + 6,
-                               floor)
+        f, uv_fit = _at_solution(obs, u, p, q, jnp.asarray(confidence[k], dtype))
+        f = np.asarray(f, np.float64)
+        sigma = residual_sigma(np.asarray(uv_fit), uv[k], confidence[k], NFIT + 6, floor)
         stds.append(np.sqrt(np.clip(np.diag(control_covariance(f, sigma)), 0, None)))
         fishers.append(f)
         sigmas.append(sigma)

@@ -23,8 +23,7 @@ import jax.numpy as jnp
 
 from facejax.controls import face_controls
 from facejax.fit.observe import Observer, full_controls, points_3d, project_points
-from facejax.integrate import backtrack
-from facejax.reduced import reduced_energy
+from facejax.reduced import bfgs_equilibrium, reduced_energy
 
 
 class BFGSSolver(eqx.Module):
@@ -53,34 +52,7 @@ def neutral_stiffness_inv(obs: Observer) -> jax.Array:
 
 def _bfgs(obs: Observer, u: jax.Array, q0: jax.Array, hinv0: jax.Array, solver: BFGSSolver):
     args = (obs.model, obs.basis, face_controls(obs.model, full_controls(u)))
-    dtype = q0.dtype
-    grad = jax.grad(reduced_energy)
-    eye = jnp.eye(q0.shape[0], dtype=dtype)
-
-    def energy(z):
-        return reduced_energy(z, args)
-
-    def cond(c):
-        _, _, _, k, size = c
-        return (k < solver.iterations) & (size > solver.tol)
-
-    def body(c):
-        q, g, hinv, k, _ = c
-        d = backtrack(energy, q, hinv @ g)
-        qn = q - d
-        gn = grad(qn, args)
-        s, y = -d, gn - g
-        sy = s @ y
-        ok = sy > 1e-10 * jnp.linalg.norm(s) * jnp.linalg.norm(y)
-        rho = jnp.where(ok, 1.0 / jnp.where(ok, sy, 1.0), 0.0)
-        v = eye - rho * jnp.outer(s, y)
-        hn = jnp.where(ok, v @ hinv @ v.T + rho * jnp.outer(s, s), hinv)
-        return qn, gn, hn, k + 1, jnp.max(jnp.abs(d))
-
-    init = (q0, grad(q0, args), hinv0.astype(dtype), jnp.zeros((), jnp.int32),
-            jnp.full((), jnp.inf, dtype))
-    q, _, hinv, k, size = jax.lax.while_loop(cond, body, init)
-    return q, hinv, size, k
+    return bfgs_equilibrium(args, q0, hinv0, solver.iterations, solver.tol)
 
 
 def equilibrium_bfgs(obs: Observer, kinv: jax.Array, u: jax.Array,

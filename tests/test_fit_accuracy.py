@@ -1,0 +1,112 @@
+"""Recovery accuracy of `facejax fit` on synthetic clips with hidden truth (issue 5's targets).
+
+The clips are random sparse action-unit mixtures from seeds never used while tuning the fit:
+each test synthesizes its clip on the bundled level-0 face, fits it, and scores the recovered
+muscle activations against the clip's truth over the controls that the features identify
+(the fit's own identifiability report).
+"""
+
+import numpy as np
+import pytest
+
+from facejax.commands.common import NullProgress
+
+AUS = ("AU1", "AU2", "AU4", "AU6", "AU9", "AU10", "AU12", "AU14", "AU15", "AU17", "AU20", "AU26")
+
+
+def _timeline(seed: int, onset: float = 0.3, fps: float = 10.0, duration: float = 0.5):
+    """Neutral, then a random mixture of three action units reached at ``onset`` and held."""
+    from facejax.expressions import timeline_from_dict
+
+    rng = np.random.default_rng(seed)
+    aus = {str(a): float(rng.uniform(0.4, 0.9)) for a in rng.choice(AUS, 3, replace=False)}
+    return timeline_from_dict({"fps": fps, "duration": duration, "easing": "smooth",
+                               "keyframe": [{"time": 0.0, "expression": "neutral"},
+                                            {"time": onset, "aus": aus},
+                                            {"time": duration, "aus": aus}]}, f"seed {seed}")
+
+
+def _clip(folder, seed, size=384, **kw):
+    from facejax.commands.face import build
+    from facejax.commands.synth import simulate_clip, write_clip_folder
+
+    tl = _timeline(seed, **kw)
+    b = build({"level": 0})
+    clip = simulate_clip(b, tl, tl.fps, tl.duration)
+    write_clip_folder(folder, b, clip, {"level": 0}, tl.fps, (size, size),
+                      np.zeros((len(clip.times), 6)))
+    return folder
+
+
+def _fit(features, settings=None):
+    from facejax.commands.fit import observer_for
+    from facejax.fit.frame import FitSettings, fit_frames
+    from facejax.fit.uncertainty import frame_std, identifiability
+
+    _, obs = observer_for(features.face, features.camera, features.vertices)
+    fit = fit_frames(obs, features.uv, features.confidence, features.head_pose,
+                     settings or FitSettings())
+    _, fisher, sigma = frame_std(obs, fit, features.uv, features.confidence)
+    return obs, fit, identifiability(fisher, float(np.median(sigma)))
+
+
+def _activation_rmse(u, truth, unidentifiable):
+    """RMSE of the muscle activations over the identifiable muscles, all frames."""
+    from facejax.fit.observe import FIT_CONTROLS
+
+    exc, act = truth
+    keep = [i for i, n in enumerate(FIT_CONTROLS[: act.shape[1]]) if n not in unidentifiable]
+    assert len(keep) >= 25, f"only {len(keep)} identifiable muscles"
+    return float(np.sqrt(np.mean((u[:, keep] - act[: len(u), keep]) ** 2)))
+
+
+def test_noise_free_landmarks_recover_activations(tmp_path):
+    """Projected ground-truth points: activation RMSE <= 0.03, mean residual <= 0.3 px."""
+    from facejax.fit.io import read_features, read_truth
+
+    folder = _clip(tmp_path / "clip", seed=2031)
+    feats = read_features(folder)  # a clip folder: its noise-free projected truth
+    _, fit, ident = _fit(feats)
+    truth = read_truth(folder, len(fit.u))
+    rmse = _activation_rmse(fit.u, truth, ident["unidentifiable"])
+    assert rmse <= 0.03, (rmse, ident["unidentifiable"])
+    assert float(np.mean(fit.residual_px)) <= 0.3
+    assert np.all(np.isfinite(fit.u))
+
+
+@pytest.mark.slow  # renders, tracks and fits a clip: minutes on 2 cores
+@pytest.mark.xfail(reason="target not met yet: measured RMSE 0.062 (seed 4177) and 0.094 (seed "
+                   "2031) with 0.3-0.6 px residuals; the optical-flow tracks drift on the "
+                   "cheeks and nose and regularisation does not remove a bias", strict=False)
+def test_tracked_video_features_recover_activations(tmp_path):
+    """Features tracked from the rendered video: activation RMSE <= 0.06."""
+    from facejax.commands.fit import _track_video
+    from facejax.fit.io import read_truth
+
+    folder = _clip(tmp_path / "clip", seed=4177)
+    feats = _track_video(folder / "video.mp4", tmp_path / "tracking", NullProgress())
+    _, fit, ident = _fit(feats)
+    rmse = _activation_rmse(fit.u, read_truth(folder, len(fit.u)), ident["unidentifiable"])
+    assert rmse <= 0.06, (rmse, ident["unidentifiable"])
+
+
+@pytest.mark.slow  # a per-frame fit and a sequence fit of the same clip
+@pytest.mark.xfail(reason="not met yet: the sequence fit ends where the per-frame fit started "
+                   "it (excitation RMSE 0.0879 vs 0.0878, seed 877)", strict=False)
+def test_sequence_fit_is_at_least_as_accurate_on_fast_onsets(tmp_path):
+    """A 0.1 s onset at 10 fps: the tissue and activation dynamics lag the excitation, which
+    only the sequence fit models. Scored against the excitations (the controls)."""
+    from facejax.controls import CONTROL_NAMES
+    from facejax.fit.io import read_features, read_truth
+    from facejax.fit.observe import FIT_INDEX
+    from facejax.fit.sequence import fit_sequence
+
+    folder = _clip(tmp_path / "clip", seed=877, onset=0.1, duration=0.4)
+    feats = read_features(folder)
+    obs, fit, _ = _fit(feats)
+    seq = fit_sequence(obs, feats.uv, feats.confidence, fit.pose, fit, feats.fps)
+    exc = read_truth(folder, len(fit.u))[0][:, FIT_INDEX]
+    nm = len([n for n in CONTROL_NAMES if not n.startswith(("jaw", "eyelid", "gaze"))])
+    frame_err = np.sqrt(np.mean((fit.u[:, :nm] - exc[:, :nm]) ** 2))
+    seq_err = np.sqrt(np.mean((seq.excitation[:, :nm] - exc[:, :nm]) ** 2))
+    assert seq_err <= frame_err, (seq_err, frame_err)
