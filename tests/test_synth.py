@@ -1,8 +1,9 @@
 """``facejax synth``: the clip folder, its ground truth, bad input, and tracking accuracy on it.
 
-One simulation for the whole module: ``facejax synth configs/timelines/smile_to_surprise.toml`` (generic
-face level 0, 2 s at 30 fps, 512x512, --lossless) runs once through the command; the rollout
-it made is kept (a spy on ``simulate_clip``) and rendered again for the noisy and the ±15°
+One simulation for the whole module:
+``facejax synth configs/timelines/smile_to_surprise.toml`` (generic face level 0, 2 s at 30
+fps, 512x512, --lossless) runs once through the command; the rollout it made is kept (a spy on
+``simulate_clip``) and rendered again for the noisy and the ±15°
 turning variants with the same library code the command uses (``write_clip_folder``).
 
 Accuracy (issue 4): tracked points vs the projected truth over the points the renderer sees

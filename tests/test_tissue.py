@@ -142,7 +142,8 @@ def _point_spring(k=50.0, mass=1e-3, length=0.01) -> FaceModel:
         mandible=jnp.zeros((1,)), hinge=jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]),
         contact_k=jnp.zeros((1,)), contact_margin=jnp.full((1,), 1e-3), gravity=jnp.zeros(3),
         column_stiffness=jnp.full((1, 3, 3), k) * jnp.eye(3), muscles=no_muscles(f64),
-        lid_shift=jnp.zeros((2, 1, 3)), lid_k=jnp.zeros((2, 1)), tau_activation=jnp.array([0.015, 0.05]),
+        lid_shift=jnp.zeros((2, 1, 3)), lid_k=jnp.zeros((2, 1)),
+        tau_activation=jnp.array([0.015, 0.05]),
     )
 
 
