@@ -41,10 +41,13 @@ from facejax.face import (
     FaceModel,
     _hinge,
     kinematic_pose,
+    muscle_anchors,
     potential_energy,
     rotate_about_axis,
 )
 from facejax.integrate import EquilibriumSolver, backtrack, equilibrium
+from facejax.muscles.facial import muscle_energies
+from facejax.stiffness import projected_hessian
 from facejax.tissue import forces as tf
 
 BASIS_VERSION = 1
@@ -110,10 +113,6 @@ class ReducedSolver(eqx.Module):
     tol: float = 1e-9
     cg_steps: int = 30
     cg_rtol: float = 1e-5
-
-
-def _hessian(q, args):
-    return jax.jacfwd(jax.grad(reduced_energy))(q, args)
 
 
 def bfgs_equilibrium(args, q0: jax.Array, hinv0: jax.Array, max_steps: int, tol):
@@ -205,12 +204,62 @@ def tangent_stiffness_inv(model: FaceModel, rb: ReducedBasis, controls: Controls
     200 steps), while the Hessian at a nearby state converges in 4–5 steps. Fitting refreshes
     it at each frame's warm start: ``eqx.tree_at(lambda b: b.stiffness_inv, rb, ...)``.
     Eigenvalues below 1e-3 of the largest are raised to it (a descent direction even where
-    active muscles soften the energy). r Hessian–vector products (~0.6 s on level 0).
+    active muscles soften the energy). Assembled by :func:`reduced_hessian` (~80 ms on level 0).
     """
-    h = _hessian(q, (model, rb, controls))
-    h = 0.5 * (h + h.T)
+    return positive_inverse(reduced_hessian(model, rb, controls, q), 1e-3)
+
+
+def positive_inverse(h: jax.Array, floor: float) -> jax.Array:
+    """(r, r): the inverse of the symmetric ``h`` with eigenvalues below ``floor`` × the largest
+    raised to it."""
     w, v = jnp.linalg.eigh(h)
-    return (v / jnp.maximum(w, 1e-3 * w[-1])) @ v.T
+    return (v / jnp.maximum(w, floor * w[-1])) @ v.T
+
+
+def subspace_jacobian(model: FaceModel, rb: ReducedBasis, controls: Controls) -> jax.Array:
+    """(nfree, 3, r): ∂x/∂q, the basis carried with the bones (x is affine in q)."""
+    q = jnp.zeros(rb.rank, rb.origin.dtype)
+    return jax.jacfwd(lambda z: positions(model, rb, controls, z))(q)
+
+
+def reduced_hessian(model: FaceModel, rb: ReducedBasis, controls: Controls,
+                    q: jax.Array) -> jax.Array:
+    """(r, r) N/m: ∂²Π/∂q² of :func:`reduced_energy` at ``(controls, q)``, assembled element
+    by element (:func:`facejax.stiffness.projected_hessian`; 3× faster than autodiff's)."""
+    return projected_hessian(model, positions(model, rb, controls, q), controls,
+                             subspace_jacobian(model, rb, controls))
+
+
+def control_coupling(model: FaceModel, rb: ReducedBasis, controls: Controls,
+                     q: jax.Array) -> jax.Array:
+    """(r, nmuscle + 3) N per unit control: ∂²Π/∂q∂c for c = (activations, jaw, eyelid l, r),
+    in the order of :func:`coupling_columns`.
+
+    With it the equilibrium's implicit Jacobian is ∂q/∂c = −(∂²Π/∂q²)⁻¹ ∂²Π/∂q∂c. Π is linear
+    in the activations, so their columns are the reduced gradients of each muscle's own energy
+    (reverse passes through the fibres alone); the jaw and lids move bones and anchors, so
+    theirs are forward derivatives of the whole reduced gradient. ~20 ms on level 0 against
+    ~100 ms for a forward derivative over every control.
+    """
+    x = positions(model, rb, controls, q)
+    anchor = muscle_anchors(model, controls.jaw)
+    gm = jax.jacrev(lambda y: muscle_energies(model.muscles, y, anchor))(x)  # (nmuscle, nfree, 3)
+    act = jnp.einsum("mnk,nkr->rm", gm, subspace_jacobian(model, rb, controls))
+
+    def grad_at(pose):
+        c = controls.replace(jaw=pose[0], eyelid=pose[1:])
+        return jax.grad(reduced_energy)(q, (model, rb, c))
+
+    return jnp.concatenate([act, jax.jacfwd(grad_at)(kinematic_pose(controls))], axis=1)
+
+
+def coupling_columns(model: FaceModel) -> np.ndarray:
+    """(nmuscle + 3,) the :data:`facejax.controls.CONTROL_NAMES` index of each column of
+    :func:`control_coupling`."""
+    from facejax.controls import CONTROL_NAMES
+
+    kin = [CONTROL_NAMES.index(n) for n in ("jaw_open", "eyelid_close_l", "eyelid_close_r")]
+    return np.array(list(range(model.muscles.nmuscle)) + kin)
 
 
 _solve_jit = eqx.filter_jit(solve_reduced)
@@ -298,8 +347,8 @@ def build_basis(model: FaceModel, max_rank: int = 96, rtol: float = 2e-4,
 def with_stiffness(model: FaceModel, origin, basis, singular) -> ReducedBasis:
     """The :class:`ReducedBasis` of ``origin, basis`` with its neutral reduced Hessian's inverse."""
     rb = ReducedBasis(origin, basis, singular, jnp.zeros((basis.shape[-1],) * 2, basis.dtype))
-    h = np.asarray(jax.jit(_hessian)(jnp.zeros(rb.rank, basis.dtype),
-                                     (model, rb, Controls.zeros(model))), np.float64)
+    h = np.asarray(jax.jit(reduced_hessian)(model, rb, Controls.zeros(model),
+                                            jnp.zeros(rb.rank, basis.dtype)), np.float64)
     return eqx.tree_at(lambda b: b.stiffness_inv, rb,
                        jnp.asarray(np.linalg.inv(0.5 * (h + h.T)), basis.dtype))
 

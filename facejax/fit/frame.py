@@ -42,7 +42,9 @@ from facejax.fit.observe import (
     FIT_CONTROLS,
     NFIT,
     Observer,
+    equilibrium_q,
     fit_bounds,
+    linearization,
     linearized_at,
     observe,
     points_3d,
@@ -98,18 +100,30 @@ class FitSettings:
 
 class FrameData(eqx.Module):
     """One frame's inputs: target (n, 2) px, weight (n,) confidence, u_prev (NFIT,) the previous
-    frame's controls (temporal prior), pose_given (6,) and q0 (r,) the warm start."""
+    frame's controls (temporal prior), pose_given (6,) and q0 (r,) the warm start.
+
+    Optionally the linearization at the start (box Gauss–Newton reuses it instead of
+    assembling it again): hinv0 (r, r) and dq_du0 (r, NFIT) from
+    :func:`facejax.fit.observe.linearization`, valid where warm () is true."""
 
     target: jax.Array
     weight: jax.Array
     u_prev: jax.Array
     pose_given: jax.Array
     q0: jax.Array
+    hinv0: jax.Array | None = None
+    dq_du0: jax.Array | None = None
+    warm: jax.Array | None = None
 
 
 def residual_vector(obs: Observer, s: FitSettings, u, pose, d: FrameData) -> jax.Array:
     """The stacked residual whose squared norm is C(u, pose) (see the module docstring)."""
-    uv, _ = observe(obs, u, pose, d.q0)
+    return residual_at(obs, s, u, pose, equilibrium_q(obs, u, d.q0), d)
+
+
+def residual_at(obs: Observer, s: FitSettings, u, pose, q, d: FrameData) -> jax.Array:
+    """:func:`residual_vector` with the face at reduced coordinates ``q`` (no solve)."""
+    uv = project_points(obs, pose, points_3d(obs, u, q))
     w = d.weight / jnp.maximum(jnp.sum(d.weight), 1e-12)
     data = ((uv - d.target) * jnp.sqrt(w)[:, None]).ravel()
     pairs = symmetric_pairs()
@@ -150,6 +164,8 @@ class FrameResult(eqx.Module):
     converged: jax.Array  # () bool
     cost: jax.Array  # ()
     optimality: jax.Array  # () projected gradient (see :func:`optimality`)
+    hinv: jax.Array | None = None  # (r, r) box Gauss–Newton's linearization at the answer
+    dq_du: jax.Array | None = None  # (r, NFIT)
 
 
 @eqx.filter_jit
@@ -183,8 +199,12 @@ def fit_frame(obs: Observer, s: FitSettings, d: FrameData, u0: jax.Array,
         steps = sol.stats["num_steps"]
         converged = sol.result == optx.RESULTS.successful
     elif s.solver == "box_gauss_newton":
-        u, p, steps, converged = _box_gauss_newton(obs, s, d, jnp.clip(u0, lo, hi), p0, lo, hi)
-        pose = _pose_of(s, p, d)
+        gn = _box_gauss_newton(obs, s, d, jnp.clip(u0, lo, hi), p0, lo, hi)
+        g = 2.0 * gn.jac.T @ gn.residual
+        kkt = optimality(gn.u, g[:NFIT], g[NFIT:], lo, hi)
+        return FrameResult(u=gn.u, pose=_pose_of(s, gn.p, d), q=gn.q, steps=gn.steps,
+                           converged=gn.small | (kkt <= s.kkt_tol), cost=gn.cost,
+                           optimality=kkt, hinv=gn.hinv, dq_du=gn.dq_du)
     else:
         def cost(y):
             u, p = y
@@ -212,58 +232,111 @@ def fit_frame(obs: Observer, s: FitSettings, d: FrameData, u0: jax.Array,
                        converged=converged | (kkt <= s.kkt_tol), cost=c, optimality=kkt)
 
 
-def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi):
+class _GaussNewton(eqx.Module):
+    u: jax.Array  # (NFIT,)
+    p: jax.Array  # (6,) pose parameters
+    q: jax.Array  # (r,) the equilibrium at u
+    steps: jax.Array
+    small: jax.Array  # () bool: stopped on a negligible decrease
+    cost: jax.Array
+    residual: jax.Array  # (m,) at (u, p)
+    jac: jax.Array  # (m, NFIT + 6) at (u, p)
+    hinv: jax.Array  # (r, r) at (u, q)
+    dq_du: jax.Array  # (r, NFIT) at (u, q)
+
+
+def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _GaussNewton:
     """Gauss–Newton with the box kept exactly: each step minimises ‖r + J δ‖² (+ a tiny
     Levenberg term) within the bounds by jaxopt's box-constrained QP (coordinate descent on
     the 44×44 normal equations), then is back-tracked on the cost. The problem is nearly
-    linear between video frames, so a few steps suffice (each one Jacobian: NFIT + 6 implicit
-    tangents through the reduced equilibrium); no reparameterisation flattens the cost at a
-    bound. Returns (u, pose parameters, steps, converged)."""
+    linear between video frames, so a few steps suffice; no reparameterisation flattens the
+    cost at a bound.
+
+    The Jacobian is exact and explicit: at each accepted point the reduced Hessian is
+    assembled once (:func:`facejax.fit.observe.linearization`), giving ∂q/∂u = −H⁻¹ ∂²Π/∂q∂u
+    without tangent solves, and its inverse is the Newton matrix of the line search's
+    equilibrium solves (one or two BFGS updates each). The loop carries q, so nothing is
+    solved twice, and it ends holding the residual and Jacobian at its answer (the
+    optimality check needs no extra gradient)."""
     n = u0.shape[0]
     big = jnp.full(6, 1e6, u0.dtype)
     lo_t, hi_t = jnp.concatenate([lo, -big]), jnp.concatenate([hi, big])
     qp = jaxopt.BoxCDQP(maxiter=300, tol=1e-9)
 
-    def res(th):
-        return residual_vector(obs, s, th[:n], _pose_of(s, th[n:], d), d)
+    def res(th, q):
+        return residual_at(obs, s, th[:n], _pose_of(s, th[n:], d), q, d)
 
-    def cost(th):
-        return jnp.sum(res(th) ** 2)
+    def solve(th, q, hinv):
+        local = eqx.tree_at(lambda o: o.basis.stiffness_inv, obs, hinv)
+        return equilibrium_q(local, th[:n], q)
+
+    def jacobian(th, q, hinv, dq_du):
+        jac = jax.jacfwd(res)(th, q)
+        jac = jac.at[:, :n].add(jax.jacfwd(res, argnums=1)(th, q) @ dq_du.astype(jac.dtype))
+        return res(th, q), jac, hinv, dq_du
+
+    def linearize(th, q):
+        return jacobian(th, q, *linearization(obs, th[:n], q))
 
     def cond(c):
-        _, k, _, stalled, small = c
+        k, stalled, small = c[6], c[7], c[8]
         return (k < s.max_steps) & ~stalled & ~small
 
     def body(c):
-        th, k, f, _, _ = c
-        r, jac = res(th), jax.jacfwd(res)(th)
+        th, q, hinv, dq_du, r, jac, k, _, _ = c
+        f = jnp.sum(r**2)
         g = jac.T @ r
         h = jac.T @ jac
         h = h + 1e-9 * jnp.trace(h) / h.shape[0] * jnp.eye(h.shape[0], dtype=h.dtype)
         step = qp.run(jnp.zeros_like(th), params_obj=(h, g),
                       params_ineq=(lo_t - th, hi_t - th)).params
         slope = g @ step  # < 0: a descent direction (f's derivative along step is 2·slope)
+        # Done when the step's predicted gain is negligible or the point is well within the
+        # converged tolerance: then neither a line search nor a new Jacobian is paid for.
+        predicted = -(2.0 * slope + step @ (h @ step))
+        kkt = optimality(th[:n], 2.0 * g[:n], 2.0 * g[n:], lo, hi)
+        done = (predicted <= s.tol * f) | (kkt <= 1e-2 * s.kkt_tol)
+
+        def trial(t):
+            qt = solve(th + t * step, q, hinv)
+            return jnp.sum(res(th + t * step, qt) ** 2), qt
 
         def shrink(c2):
-            t, _ = c2
-            return 0.5 * t, cost(th + 0.5 * t * step)
+            t = 0.5 * c2[0]
+            return (t, *trial(t))
 
         def too_high(c2):
-            t, fn = c2
+            t, fn, _ = c2
             return (t > 1e-3) & ~(fn <= f + 1e-4 * t * 2 * slope)
 
-        t, fn = jax.lax.while_loop(too_high, shrink, (jnp.ones((), th.dtype), cost(th + step)))
-        ok = fn < f
-        th_new = jnp.where(ok, th + t * step, th)
-        f_new = jnp.where(ok, fn, f)
-        small = ok & (f - f_new <= s.tol * jnp.maximum(f, 1e-12))
-        return th_new, k + 1, f_new, ~ok, small
+        def take_step(_):
+            one = jnp.ones((), th.dtype)
+            t, fn, qn = jax.lax.while_loop(too_high, shrink, (one, *trial(one)))
+            ok = fn < f
+            th_new = jnp.where(ok, th + t * step, th)
+            q_new = jnp.where(ok, qn, q)
+            rn, jn, hn, dn = jax.lax.cond(ok, lambda a: linearize(a[0], a[1]),
+                                          lambda a: a[2:], (th_new, q_new, r, jac, hinv, dq_du))
+            small = ok & (f - fn <= s.tol * jnp.maximum(f, 1e-12))
+            return th_new, q_new, hn, dn, rn, jn, k + 1, ~ok, small
+
+        return jax.lax.cond(done, lambda _: (th, q, hinv, dq_du, r, jac, k, jnp.zeros((), bool),
+                                              jnp.ones((), bool)), take_step, None)
 
     th0 = jnp.concatenate([u0, p0])
+    if d.warm is None:
+        q0 = equilibrium_q(obs, u0, d.q0)
+        r0, jac0, hinv0, dq0 = linearize(th0, q0)
+    else:  # the previous frame's answer, and its linearization, where d.warm says so
+        q0 = jax.lax.cond(d.warm, lambda: d.q0, lambda: equilibrium_q(obs, u0, d.q0))
+        r0, jac0, hinv0, dq0 = jax.lax.cond(
+            d.warm, lambda a: jacobian(th0, q0, *a), lambda a: linearize(th0, q0),
+            (d.hinv0, d.dq_du0))
     no = jnp.zeros((), bool)
-    th, k, _, _, small = jax.lax.while_loop(
-        cond, body, (th0, jnp.zeros((), jnp.int32), cost(th0), no, no))
-    return th[:n], th[n:], k, small
+    th, q, hinv, dq_du, r, jac, k, _, small = jax.lax.while_loop(
+        cond, body, (th0, q0, hinv0, dq0, r0, jac0, jnp.zeros((), jnp.int32), no, no))
+    return _GaussNewton(u=th[:n], p=th[n:], q=q, steps=k, small=small, cost=jnp.sum(r**2),
+                        residual=r, jac=jac, hinv=hinv, dq_du=dq_du)
 
 
 def optimality(u, gu, gp, lo, hi) -> jax.Array:
@@ -310,6 +383,11 @@ class FrameFit:
         return float(np.mean(self.seconds))
 
 
+def _repeat(a, n: int, dtype) -> jax.Array:
+    a = np.asarray(a)
+    return jnp.asarray(np.broadcast_to(a, (n, *a.shape)), dtype)
+
+
 def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.ndarray,
                settings: FitSettings = FitSettings(), u0: np.ndarray | None = None,
                on_frame=None) -> FrameFit:
@@ -329,11 +407,17 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
     B = max(1, int(settings.batch_frames))
     u_prev = np.zeros(NFIT)
     pose_prev = np.asarray(pose0[0], np.float64)
-    q_prev = np.zeros(obs.basis.rank)
+    rank = obs.basis.rank
+    q_prev = np.zeros(rank)
+    # Box Gauss–Newton's linearization at the previous answer: the next frame starts there.
+    lin_prev = (np.zeros((rank, rank)), np.zeros((rank, NFIT)), False)
     out = {k: [] for k in ("u", "pose", "q", "res", "ok", "steps", "sec")}
     batched = eqx.filter_vmap(fit_frame, in_axes=(None, None, 0, 0, 0)) if B > 1 else None
     compile_s = 0.0
-    if nframe > B:  # compile the per-frame refresh outside the timed frames
+    # Box Gauss–Newton assembles its own Newton matrix at every step; the other solvers get
+    # the tangent stiffness at each frame's warm start.
+    refresh = settings.solver != "box_gauss_newton"
+    if refresh and nframe > B:  # compile the per-frame refresh outside the timed frames
         t = time.perf_counter()
         jax.block_until_ready(linearized_at(obs, jnp.zeros(NFIT, dtype),
                                             jnp.zeros(obs.basis.rank, dtype)))
@@ -346,12 +430,15 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
             start_pose = np.asarray(pose0[ks], np.float64)
         d = FrameData(target=jnp.asarray(uv[ks], dtype),
                       weight=jnp.asarray(confidence[ks], dtype),
-                      u_prev=jnp.asarray(np.broadcast_to(u_prev, (len(ks), NFIT)), dtype),
+                      u_prev=_repeat(u_prev, len(ks), dtype),
                       pose_given=jnp.asarray(pose0[ks], dtype),
-                      q0=jnp.asarray(np.broadcast_to(q_prev, (len(ks), len(q_prev))), dtype))
+                      q0=_repeat(q_prev, len(ks), dtype),
+                      hinv0=_repeat(lin_prev[0], len(ks), dtype),
+                      dq_du0=_repeat(lin_prev[1], len(ks), dtype),
+                      warm=jnp.full(len(ks), lin_prev[2] and u0 is None))
         t = time.perf_counter()
         # The first frame starts at neutral, whose Newton matrix the basis carries.
-        obs_k = obs if k0 == 0 else linearized_at(obs, jnp.asarray(u_prev, dtype),
+        obs_k = obs if k0 == 0 or not refresh else linearized_at(obs, jnp.asarray(u_prev, dtype),
                                                   jnp.asarray(q_prev, dtype))
         if batched is not None:
             r = batched(obs_k, settings, d, jnp.asarray(start_u, dtype),
@@ -374,6 +461,8 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
         out["steps"].append(np.asarray(r.steps, np.int64))
         out["sec"].append(np.full(len(ks), dt / len(ks)))
         u_prev, pose_prev, q_prev = out["u"][-1][-1], out["pose"][-1][-1], out["q"][-1][-1]
+        if r.hinv is not None:
+            lin_prev = (np.asarray(r.hinv[-1]), np.asarray(r.dq_du[-1]), True)
         if on_frame is not None:
             on_frame(len(ks))
     cat = {k: np.concatenate(v) for k, v in out.items()}

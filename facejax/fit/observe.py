@@ -22,7 +22,11 @@ from facejax.face import FaceModel, skin_positions
 from facejax.reduced import (
     ReducedBasis,
     ReducedSolver,
+    control_coupling,
+    coupling_columns,
     positions,
+    positive_inverse,
+    reduced_hessian,
     solve_reduced,
     tangent_stiffness_inv,
 )
@@ -83,6 +87,18 @@ def linearized_at(obs: Observer, u: jax.Array, q: jax.Array) -> Observer:
     c = _controls(obs, u)
     k = tangent_stiffness_inv(obs.model, obs.basis, c, jax.lax.stop_gradient(q))
     return eqx.tree_at(lambda o: o.basis.stiffness_inv, obs, jax.lax.stop_gradient(k))
+
+
+def linearization(obs: Observer, u: jax.Array, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(H⁻¹ (r, r) m/N, ∂q/∂u (r, NFIT))`` at the equilibrium ``q`` of fitted controls ``u``:
+    the inverse reduced Hessian (also the Newton matrix of solves near ``(u, q)``) and the
+    equilibrium's exact Jacobian by the implicit function theorem, −H⁻¹ ∂²Π/∂q∂u — one Hessian
+    assembly and one coupling (~0.1 s on level 0) instead of NFIT tangent solves."""
+    c = _controls(obs, u)
+    hinv = positive_inverse(reduced_hessian(obs.model, obs.basis, c, q), 1e-6)
+    select = (coupling_columns(obs.model)[:, None] == FIT_INDEX[None, :]).astype(np.float32)
+    coupling = control_coupling(obs.model, obs.basis, c, q) @ jnp.asarray(select, hinv.dtype)
+    return hinv, -hinv @ coupling
 
 
 def points_3d(obs: Observer, u: jax.Array, q: jax.Array) -> jax.Array:

@@ -164,6 +164,14 @@ def fibre_lengths(muscles: FacialMuscles, x: jax.Array, anchor: jax.Array) -> ja
     return jnp.sqrt(jnp.sum(muscles.metric * d * d, axis=1) + 1e-24)
 
 
+def muscle_energies(muscles: FacialMuscles, x: jax.Array, anchor: jax.Array) -> jax.Array:
+    """(nmuscle,) J: each muscle's energy at unit activation, Σₑ Fmax w l₀ Φ(l/l₀) over its
+    entries (the muscles' term of the potential is linear in the activations)."""
+    s = fibre_lengths(muscles, x, anchor) / muscles.rest_length
+    e = muscles.fmax[muscles.muscle] * muscles.weight * muscles.rest_length
+    return jax.ops.segment_sum(e * force_length_integral(s), muscles.muscle, muscles.nmuscle)
+
+
 def muscle_energy(muscles: FacialMuscles, x: jax.Array, anchor: jax.Array,
                   activation: jax.Array) -> jax.Array:
     """E = Σₑ a Fmax w l₀ Φ(l/l₀), J; −∇ₓE is the muscles' force on the free nodes.
@@ -171,6 +179,4 @@ def muscle_energy(muscles: FacialMuscles, x: jax.Array, anchor: jax.Array,
     anchor: (ne, 3) current anchors (see :func:`facejax.face.muscle_anchors`).
     activation: (nmuscle,) in [0, 1].
     """
-    s = fibre_lengths(muscles, x, anchor) / muscles.rest_length
-    scale = (activation * muscles.fmax)[muscles.muscle] * muscles.weight * muscles.rest_length
-    return jnp.sum(scale * force_length_integral(s))
+    return activation @ muscle_energies(muscles, x, anchor)

@@ -1,0 +1,116 @@
+"""The face's stiffness in a subspace, assembled element by element: Jᵀ (∂²Π/∂x²) J.
+
+The reduced Hessian of :func:`facejax.reduced.reduced_energy` by forward-over-reverse autodiff
+costs r Hessian–vector products of the whole lattice (~250 ms on level 0, r = 84, 2-core CPU).
+Here every energy term's small local Hessian (3×3 per spring, fibre and contact node, 18×18 per
+prism) is formed directly, applied to its nodes' rows of the subspace Jacobian J = ∂x/∂q and
+scattered onto the nodes, and one dense product Jᵀ (K J) finishes it (~80 ms).
+
+The local energies are the formulas of :func:`facejax.face.potential_energy`'s terms, built from
+the same density functions; ``tests/test_stiffness.py`` checks the assembly against autodiff's
+Hessian, so the two cannot drift apart silently.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from facejax.face import Controls, FaceModel, all_nodes, bone_pose, muscle_anchors
+from facejax.muscles.facial import force_length_integral
+from facejax.tissue import forces as tf
+
+
+def _prism_volume_local(p: jax.Array) -> jax.Array:
+    """() m³: the volume of one prism from its six nodes ``p`` (6, 3), as in the lattice."""
+    return tf.prism_volume(p, jnp.arange(6)[None])[0]
+
+
+def _volume_third_derivative(dtype) -> jax.Array:
+    """(18, 18, 18): ∂³V/∂p³. The prism volume is a cubic form in the 18 node coordinates, so
+    its Hessian is linear in them: ∇²V(p) = T · p."""
+    flat = lambda z: _prism_volume_local(z.reshape(6, 3))  # noqa: E731
+    return jax.jacfwd(jax.hessian(flat))(jnp.zeros(18, dtype))
+
+
+def _spring_hessians(model: FaceModel, xa: jax.Array) -> jax.Array:
+    """(nspring, 3, 3) N/m: ∂²E_s/∂d² of each spring in its end-to-end vector d."""
+    k = model.spring_k()
+
+    def energy(d, rest, kk):
+        strain = tf.safe_norm(d) / rest - 1.0
+        return kk * rest**2 * tf.biphasic_energy_density(
+            strain, model.biphasic_strain, model.biphasic_ratio, model.biphasic_width)
+
+    i, j = model.spring_ij[:, 0], model.spring_ij[:, 1]
+    return jax.vmap(jax.hessian(energy))(xa[j] - xa[i], model.spring_rest, k)
+
+
+def _prism_hessians(model: FaceModel, xa: jax.Array) -> jax.Array:
+    """(nprism, 18, 18) N/m: Hessian of ½ κ V₀ (V/V₀ − 1)² in the prism's node coordinates."""
+    p = xa[model.prism_nodes].reshape(-1, 18)
+    hv = (p @ _volume_third_derivative(p.dtype).reshape(18, -1)).reshape(-1, 18, 18)
+    g = 0.5 * jnp.einsum("pab,pb->pa", hv, p)  # ∇V: V is homogeneous of degree 3
+    v = jnp.sum(g * p, -1) / 3.0
+    v0 = model.prism_rest_volume
+    kappa = model.volume_modulus_ratio * model.layer_modulus[model.prism_layer]
+    return ((kappa / v0)[:, None, None] * g[:, :, None] * g[:, None, :]
+            + (kappa * (v / v0 - 1.0))[:, None, None] * hv)
+
+
+def _fibre_hessians(model: FaceModel, x: jax.Array, controls: Controls) -> jax.Array:
+    """(nentry, 3, 3) N/m: each muscle fibre's Hessian in its insertion node's position."""
+    mu = model.muscles
+    scale = (controls.activation * mu.fmax)[mu.muscle] * mu.weight * mu.rest_length
+
+    def energy(y, anchor, metric, rest, sc):
+        length = jnp.sqrt(jnp.sum(metric * (y - anchor) ** 2) + 1e-24)
+        return sc * force_length_integral(length / rest)
+
+    return jax.vmap(jax.hessian(energy))(x[mu.node], muscle_anchors(model, controls.jaw),
+                                         mu.metric, mu.rest_length, scale)
+
+
+def _contact_hessians(model: FaceModel, x: jax.Array, bone, normal) -> jax.Array:
+    """(nfree, 3, 3) N/m: the skull-contact penalty's Hessian at each free node."""
+
+    def energy(y, point, n, k, margin):
+        gap = jnp.sum((y - point) * n)
+        return 0.5 * k * tf.softplus(margin - gap, 0.25 * margin) ** 2
+
+    v = model.node_vertex
+    return jax.vmap(jax.hessian(energy))(x, bone[v], normal[v], model.contact_k,
+                                         model.contact_margin)
+
+
+def projected_hessian(model: FaceModel, x: jax.Array, controls: Controls,
+                      jf: jax.Array) -> jax.Array:
+    """(r, r) N/m: Jᵀ K(x) J, K = ∂²Π/∂x² at free-node positions ``x`` (nfree, 3) under
+    ``controls`` and J = ``jf`` (nfree, 3, r) a subspace Jacobian ∂x/∂q (x affine in q).
+
+    Exact up to rounding (the same as autodiff's Hessian of Π(x(q))); gravity and external
+    loads are linear in x and contribute nothing. Traceable.
+    """
+    r = jf.shape[-1]
+    bone, normal = bone_pose(model, controls)
+    xa = all_nodes(model, x, bone)
+    ja = jnp.concatenate([jf, jnp.zeros((model.nvert, 3, r), jf.dtype)], 0)  # bone: fixed
+
+    # K·J node by node: each element's local Hessian applied to its nodes' rows of J.
+    i, j = model.spring_ij[:, 0], model.spring_ij[:, 1]
+    ws = jnp.einsum("sab,sbr->sar", _spring_hessians(model, xa), ja[j] - ja[i])
+    kj = jax.ops.segment_sum(ws, j, model.nnode) - jax.ops.segment_sum(ws, i, model.nnode)
+    nodes = model.prism_nodes
+    dp = ja[nodes].reshape(nodes.shape[0], 18, r)
+    wp = (_prism_hessians(model, xa) @ dp).reshape(-1, 3, r)
+    kj = kj + jax.ops.segment_sum(wp, nodes.reshape(-1), model.nnode)
+    kj = kj[: model.nfree]
+
+    mu = model.muscles
+    wm = jnp.einsum("eab,ebr->ear", _fibre_hessians(model, x, controls), jf[mu.node])
+    kj = kj.at[mu.node].add(wm)
+    kj = kj + jnp.einsum("nab,nbr->nar", _contact_hessians(model, x, bone, normal), jf)
+    lid = jnp.einsum("e,en->n", controls.eyelid, model.lid_k)  # the lids' pull, N/m per node
+    kj = kj + lid[:, None, None] * jf
+    h = jf.reshape(-1, r).T @ kj.reshape(-1, r)
+    return 0.5 * (h + h.T)

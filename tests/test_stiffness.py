@@ -1,0 +1,84 @@
+"""The assembled reduced Hessian and control coupling against autodiff, and the explicit
+implicit Jacobian of the reduced equilibrium against finite differences (level 0, float64)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from facejax import reduced as R
+from facejax.controls import CONTROL_NAMES, face_controls
+from facejax.face import bone_pose, build_face_model
+from facejax.fit.observe import FIT_INDEX, NFIT, Observer, equilibrium_q, linearization
+from facejax.mesh.generic import generic_face
+from facejax.scene import framing_camera
+from facejax.tissue import forces as tf
+
+
+@pytest.fixture(scope="module")
+def face():
+    return generic_face(0)
+
+
+@pytest.fixture(scope="module")
+def model(face):
+    return build_face_model(face, dtype=np.float64)
+
+
+def _random_basis(model, rank, seed):
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.normal(size=(3 * model.nfree, rank)))
+    return R.with_stiffness(model, model.rest, jnp.asarray(q.reshape(model.nfree, 3, rank)),
+                            jnp.ones(rank))
+
+
+def _controls(seed):
+    rng = np.random.default_rng(seed)
+    u = np.zeros(len(CONTROL_NAMES))
+    u[:35] = rng.uniform(0, 1, 35)
+    u[CONTROL_NAMES.index("jaw_open")] = 0.15
+    u[CONTROL_NAMES.index("eyelid_close_l")] = 0.3
+    u[CONTROL_NAMES.index("eyelid_close_r")] = 0.8
+    return u
+
+
+def test_assembled_hessian_and_coupling_match_autodiff(model):
+    rb = _random_basis(model, 5, 0)
+    c = face_controls(model, jnp.asarray(_controls(1)))
+    # A large random displacement: springs in tension and compression, nodes in the bone.
+    q = jnp.asarray(np.random.default_rng(2).normal(size=5)) * 0.3
+    x = R.positions(model, rb, c, q)
+    bone, normal = bone_pose(model, c)
+    gap = tf.skull_contact_gap(x, bone, normal, model.node_vertex)
+    assert np.sum(np.asarray(gap) < np.asarray(model.contact_margin)) > 10  # contact is exercised
+
+    ref = jax.jit(jax.hessian(R.reduced_energy))(q, (model, rb, c))
+    got = jax.jit(R.reduced_hessian)(model, rb, c, q)
+    assert np.max(np.abs(got - ref)) < 1e-9 * np.max(np.abs(ref))
+
+    def grad_q(vec):
+        return jax.grad(R.reduced_energy)(q, (model, rb, face_controls(model, vec)))
+
+    ref_c = jax.jit(jax.jacfwd(grad_q))(jnp.asarray(_controls(1)))[:, R.coupling_columns(model)]
+    got_c = jax.jit(R.control_coupling)(model, rb, c, q)
+    assert np.max(np.abs(got_c - ref_c)) < 1e-9 * np.max(np.abs(ref_c))
+
+
+def test_explicit_equilibrium_jacobian_matches_finite_differences(model, face):
+    rb = _random_basis(model, 6, 3)
+    obs = Observer(model, rb, framing_camera(face, 64, 64), jnp.arange(4),
+                   R.ReducedSolver(newton_steps=300, tol=1e-14))
+    u = jnp.asarray(_controls(4)[FIT_INDEX]) * 0.5
+    solve = eqx.filter_jit(equilibrium_q)
+    q = solve(obs, u, None)
+    hinv, dq_du = eqx.filter_jit(linearization)(obs, u, q)
+    assert dq_du.shape == (rb.rank, NFIT)
+    c = face_controls(model, jnp.zeros(len(CONTROL_NAMES)).at[FIT_INDEX].set(u))
+    assert np.allclose(hinv @ jax.jit(R.reduced_hessian)(model, rb, c, q), np.eye(rb.rank),
+                       atol=1e-8)
+    h = 1e-5
+    for k in (CONTROL_NAMES.index("zygomaticus_major_l"), 35, 37):  # a muscle, jaw, a lid
+        e = jnp.zeros(NFIT).at[k].set(h)
+        fd = (solve(obs, u + e, q) - solve(obs, u - e, q)) / (2 * h)
+        assert np.max(np.abs(dq_du[:, k] - fd)) < 1e-5 * np.max(np.abs(fd)) + 1e-12
