@@ -11,6 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = {
     "face_tour.py": ("mesh_landmarks.png", "tissue.png", "muscles.png", "expressions.png"),
+    "inverse.py": ("recovery.png", "identifiability.png", "noise.png", "transducer.png"),
     "neck.py": ("passive_drop.png", "tension_control.png"),
 }
 

@@ -10,19 +10,21 @@ range) and, with ``pose = "joint"``, the head pose ``p`` — through the reduced
 implicit differentiation (:mod:`facejax.fit.observe`). ``|u|_ε = u² / √(u² + ε²)`` is a smooth
 L1. Every term is a sum of squares, so least-squares solvers see the residual vector.
 
-Solvers (``FitSettings.solver``): ``box_gauss_newton`` (the default: Gauss–Newton steps
-solved within the bounds by jaxopt's box-constrained QP); optimistix ``levenberg_marquardt``,
-``gauss_newton`` and ``bfgs``, with the bounds by the smooth reparameterisation
-``u = lo + (hi − lo) σ(z)``; jaxopt ``lbfgsb`` and ``projected_gradient`` with native box
-bounds. Each frame is warm-started from the previous one (controls, pose and the equilibrium's
-reduced coordinates), and its reduced solves use the tangent stiffness at the previous frame's
-solution (:func:`facejax.fit.observe.linearized_at`); ``batch_frames`` > 1 solves that many
-frames at once with ``vmap``, all started from the previous batch's last.
+Solvers (``FitSettings.solver``): ``box_gauss_newton`` (the default: Gauss–Newton steps on
+the exact, explicit Jacobian, solved within the bounds by jaxopt's box-constrained QP);
+optimistix ``levenberg_marquardt``, ``gauss_newton`` and ``bfgs``, with the bounds by the smooth
+reparameterisation ``u = lo + (hi − lo) σ(z)``; jaxopt ``lbfgsb`` and ``projected_gradient``
+with native box bounds. Each frame is warm-started from the previous one (controls, pose and
+the equilibrium's reduced coordinates). Box Gauss–Newton also starts from the previous frame's
+linearization (:func:`facejax.fit.observe.linearization`); the other solvers' reduced solves
+use the tangent stiffness at the previous frame's solution
+(:func:`facejax.fit.observe.linearized_at`). ``batch_frames`` > 1 solves that many frames at
+once with ``vmap``, all started from the previous batch's last.
 
-Measured on level 0 (2-core CPU, noise-free clip of a random 3-AU mixture): box Gauss–Newton
-converged every frame in 2–6 steps to 0.03–0.06 px (~6 s per frame); Levenberg–Marquardt
-with 10 steps left the onset frames at 0.3–0.5 px, its sigmoid flat for muscles started at
-0; L-BFGS-B needed 100 iterations and up to 2 min on onset frames.
+Measured on level 0 (2-core CPU): box Gauss–Newton fits a noise-free smile in 2–4 steps per
+frame, 0.32 s per frame, to activation RMSE 2e-5. Levenberg–Marquardt with 10 steps left onset
+frames at 0.3–0.5 px, its sigmoid flat for muscles started at 0; L-BFGS-B needed 100
+iterations and up to 2 min on onset frames.
 """
 
 from __future__ import annotations
@@ -438,8 +440,12 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
                       warm=jnp.full(len(ks), lin_prev[2] and u0 is None))
         t = time.perf_counter()
         # The first frame starts at neutral, whose Newton matrix the basis carries.
-        obs_k = obs if k0 == 0 or not refresh else linearized_at(obs, jnp.asarray(u_prev, dtype),
-                                                  jnp.asarray(q_prev, dtype))
+        obs_k = obs
+        if k0 > 0 and refresh:
+            obs_k = linearized_at(obs, jnp.asarray(u_prev, dtype), jnp.asarray(q_prev, dtype))
+        elif lin_prev[2]:  # box Gauss–Newton from a given start: solve it from the last answer
+            obs_k = eqx.tree_at(lambda o: o.basis.stiffness_inv, obs,
+                                jnp.asarray(lin_prev[0], dtype))
         if batched is not None:
             r = batched(obs_k, settings, d, jnp.asarray(start_u, dtype),
                         jnp.asarray(start_pose, dtype))

@@ -20,7 +20,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from facejax.fit.observe import FIT_CONTROLS, NFIT, Observer, linearized_at, observe
+from facejax.fit.observe import (
+    FIT_CONTROLS,
+    NFIT,
+    Observer,
+    linearization,
+    points_3d,
+    project_points,
+)
 
 SIGMA_FLOOR_PX = 0.3
 RIDGE = 1e-6  # relative to the mean diagonal of F
@@ -28,12 +35,16 @@ RIDGE = 1e-6  # relative to the mean diagonal of F
 
 @eqx.filter_jit
 def fisher_information(obs: Observer, u, pose, q, weight) -> jax.Array:
-    """((NFIT + 6), (NFIT + 6)) Σ_i c_i J_iᵀ J_i (px⁻² per σ² = 1 px²)."""
+    """((NFIT + 6), (NFIT + 6)) Σ_i c_i J_iᵀ J_i (px⁻² per σ² = 1 px²) at the equilibrium
+    ``q`` of ``u``, with the equilibrium's explicit Jacobian (no tangent solves)."""
 
-    def features(theta):
-        return observe(obs, theta[:NFIT], theta[NFIT:], q)[0]
+    def features(theta, z):
+        return project_points(obs, theta[NFIT:], points_3d(obs, theta[:NFIT], z))
 
-    j = jax.jacfwd(features)(jnp.concatenate([u, pose]))  # (n, 2, NFIT + 6)
+    theta = jnp.concatenate([u, pose])
+    _, dq_du = linearization(obs, u, q)
+    j = jax.jacfwd(features)(theta, q)  # (n, 2, NFIT + 6)
+    j = j.at[..., :NFIT].add(jax.jacfwd(features, argnums=1)(theta, q) @ dq_du.astype(j.dtype))
     return jnp.einsum("n,nap,naq->pq", weight, j, j)
 
 
@@ -54,9 +65,8 @@ def residual_sigma(uv_fit, target, weight, dof: int, floor: float = SIGMA_FLOOR_
 
 @eqx.filter_jit
 def _at_solution(obs: Observer, u, pose, q, weight):
-    # The tangent stiffness at the solution makes each of the Jacobian's CG tangents ~1 step.
-    local = linearized_at(obs, u, q)
-    return fisher_information(local, u, pose, q, weight), observe(local, u, pose, q)[0]
+    return fisher_information(obs, u, pose, q, weight), project_points(obs, pose,
+                                                                       points_3d(obs, u, q))
 
 
 def frame_std(obs: Observer, fit, uv, confidence, floor: float = SIGMA_FLOOR_PX):

@@ -2,10 +2,11 @@
 Hessian.
 
 Generating training samples needs an equilibrium that is cheap per sample. A dense Newton step
-costs one reduced Hessian (r ≈ 84 tangents of the full energy, ~0.55 s on level 0, 2 cores),
-an energy gradient ~4 ms. BFGS whose initial inverse Hessian is the neutral face's reduced
-stiffness inverse (``ReducedBasis.stiffness_inv``), with a step back-tracked on the energy,
-costs one gradient per iteration and reaches a stationarity ‖∂Π/∂q‖ of ~1e-5 N in 20–40
+costs one reduced Hessian (:func:`facejax.reduced.reduced_hessian`, ~80 ms on level 0, 2 cores)
+and an energy gradient ~4 ms, and a solve from neutral needs several. BFGS whose initial
+inverse Hessian is the neutral face's reduced stiffness inverse
+(``ReducedBasis.stiffness_inv``), with a step back-tracked on the energy, costs one gradient
+per iteration and reaches a stationarity ‖∂Π/∂q‖ of ~1e-5 N in 20–40
 iterations on level 0 (measured on mixed samples: features within 0.01 px of a 300-iteration
 solve in most samples; the chord iteration with the same matrix needs several times more). The
 minimised energy is :func:`facejax.reduced.reduced_energy`, so the samples are the equilibria
