@@ -185,8 +185,8 @@ for a, b, rho in ident["confused_pairs"][:8]:
 rng = np.random.default_rng(0)
 noise_rmse, noise_res = [], []
 for s in NOISE_PX:
-    uv = feats.uv + rng.normal(0.0, s, feats.uv.shape) if s > 0 else feats.uv
-    f = fit_frames(obs, uv, feats.confidence, feats.head_pose, FitSettings())
+    uv = feats.uv + rng.normal(0.0, s, feats.uv.shape)
+    f = fit_frames(obs, uv, feats.confidence, feats.head_pose, FitSettings()) if s > 0 else fit
     noise_rmse.append(activation_rmse(f.u))
     noise_res.append(float(np.mean(f.residual_px)))
     print(f"noise {s:.1f} px: RMSE {noise_rmse[-1]:.4f}, residual {noise_res[-1]:.2f} px, "
@@ -216,8 +216,8 @@ from facejax.transducer.data import GeneratorConfig, generate_dataset  # noqa: E
 from facejax.transducer.model import predict  # noqa: E402
 from facejax.transducer.train import TrainSettings, train_transducer  # noqa: E402
 
-gen = GeneratorConfig(samples=256 if SMALL else 8000, seed=0)
-train = TrainSettings(hidden=(128, 128), epochs=60 if SMALL else 200, seed=0)
+gen = GeneratorConfig(samples=128 if SMALL else 8000, seed=0)
+train = TrainSettings(hidden=(128, 128), epochs=40 if SMALL else 200, seed=0)
 t = time.perf_counter()
 dataset = generate_dataset(obs, gen)
 network, history = train_transducer(obs, dataset, train)

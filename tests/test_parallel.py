@@ -94,3 +94,64 @@ def test_in_process_single_device_and_errors():
         sharded_vmap(lambda a: a, jnp.ones(3), in_axes=None)
     with pytest.raises(ValueError, match="in_axes"):
         sharded_vmap(lambda a: a, jnp.ones(3), in_axes=1)
+
+
+FIT_SCRIPT = textwrap.dedent("""
+    import dataclasses, sys, json
+    sys.path.insert(0, {tests!r})
+    from facejax.xla_flags import set_xla_cpu_flags
+    set_xla_cpu_flags()
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    from conftest import _patch_face
+    from facejax import reduced as R
+    from facejax.face import build_face_model
+    from facejax.fit.frame import FitSettings, fit_frames
+    from facejax.fit.observe import NFIT, Observer, observe
+    from facejax.parallel import batch_mesh
+    from facejax.vision.camera import Camera
+
+    assert jax.device_count() == 4, jax.devices()
+    face = _patch_face(5)
+    face = dataclasses.replace(face, mandible=(face.vertices[:, 1] < 0).astype(float))
+    model = build_face_model(face, with_muscles=False, dtype=np.float64)
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(3 * model.nfree, 4)))
+    rb = R.with_stiffness(model, model.rest, jnp.asarray(q.reshape(model.nfree, 3, 4)),
+                          jnp.ones(4))
+    cam = Camera(2000.0, 2000.0, 127.5, 127.5, np.eye(3), [0.0, 0.0, 0.3], 256, 256)
+    obs = Observer(model, rb, cam, jnp.arange(model.nvert))
+    jaw = 35  # the patch has no muscles; its lower half hangs on the jaw
+    truth = np.zeros((4, NFIT))
+    truth[:, jaw] = np.linspace(0.02, 0.08, 4)
+    pose = np.zeros((4, 6))
+    uv = np.stack([np.asarray(observe(obs, jnp.asarray(u), jnp.asarray(p))[0])
+                   for u, p in zip(truth, pose)])
+    s = FitSettings(pose="given", batch_frames=4, max_steps=4)
+    four = fit_frames(obs, uv, np.ones(uv.shape[:2]), pose, s)
+    one = fit_frames(obs, uv, np.ones(uv.shape[:2]), pose, s,
+                     mesh=batch_mesh(jax.devices()[:1]))
+    print(json.dumps({{"err": float(np.abs(four.u - one.u).max()),
+                      "jaw_err": float(np.abs(four.u[:, jaw] - truth[:, jaw]).max()),
+                      "residual_px": float(four.residual_px.max())}}))
+""")
+
+
+@pytest.mark.slow  # two compilations of the batched frame fit: about a minute on 2 cores
+def test_batched_fit_sharded_over_4_cpu_devices_equals_one_device(tmp_path):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+                        ).strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    script = tmp_path / "fit_sharded.py"
+    script.write_text(FIT_SCRIPT.format(tests=str(ROOT / "tests")))
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    import json
+
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["err"] <= TOL, out
+    assert out["jaw_err"] < 1e-3 and out["residual_px"] < 0.05, out  # the fits are real

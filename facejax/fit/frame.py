@@ -19,7 +19,8 @@ the equilibrium's reduced coordinates). Box Gauss–Newton also starts from the 
 linearization (:func:`facejax.fit.observe.linearization`); the other solvers' reduced solves
 use the tangent stiffness at the previous frame's solution
 (:func:`facejax.fit.observe.linearized_at`). ``batch_frames`` > 1 solves that many frames at
-once with ``vmap``, all started from the previous batch's last.
+once, all started from the previous batch's last, with ``vmap`` sharded over the devices
+(:func:`facejax.parallel.sharded_vmap`: one slice of the batch per GPU, or per CPU device).
 
 Measured on level 0 (2-core CPU): box Gauss–Newton fits a noise-free smile in 2–4 steps per
 frame, 0.32 s per frame, to activation RMSE 2e-5. Levenberg–Marquardt with 10 steps left onset
@@ -52,6 +53,7 @@ from facejax.fit.observe import (
     points_3d,
     project_points,
 )
+from facejax.parallel import sharded_vmap
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
@@ -392,7 +394,7 @@ def _repeat(a, n: int, dtype) -> jax.Array:
 
 def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.ndarray,
                settings: FitSettings = FitSettings(), u0: np.ndarray | None = None,
-               on_frame=None) -> FrameFit:
+               on_frame=None, mesh=None) -> FrameFit:
     """Fit every frame of a clip.
 
     Args:
@@ -402,6 +404,8 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
       u0: (nframe, NFIT) initial controls (e.g. a transducer's prediction); default: the
         previous frame's solution (0 for the first frame).
       on_frame(n): called after every n frames solved.
+      mesh: the devices a batch (``batch_frames`` > 1) is sharded over (a mesh with a
+        ``"batch"`` axis, :func:`facejax.parallel.batch_mesh`; default every device).
     """
     uv = np.asarray(uv, np.float64)
     nframe = uv.shape[0]
@@ -414,7 +418,6 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
     # Box Gauss–Newton's linearization at the previous answer: the next frame starts there.
     lin_prev = (np.zeros((rank, rank)), np.zeros((rank, NFIT)), False)
     out = {k: [] for k in ("u", "pose", "q", "res", "ok", "steps", "sec")}
-    batched = eqx.filter_vmap(fit_frame, in_axes=(None, None, 0, 0, 0)) if B > 1 else None
     compile_s = 0.0
     # Box Gauss–Newton assembles its own Newton matrix at every step; the other solvers get
     # the tangent stiffness at each frame's warm start.
@@ -446,9 +449,10 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
         elif lin_prev[2]:  # box Gauss–Newton from a given start: solve it from the last answer
             obs_k = eqx.tree_at(lambda o: o.basis.stiffness_inv, obs,
                                 jnp.asarray(lin_prev[0], dtype))
-        if batched is not None:
-            r = batched(obs_k, settings, d, jnp.asarray(start_u, dtype),
-                        jnp.asarray(start_pose, dtype))
+        if B > 1:
+            r = sharded_vmap(fit_frame, obs_k, settings, d, jnp.asarray(start_u, dtype),
+                             jnp.asarray(start_pose, dtype), in_axes=(None, None, 0, 0, 0),
+                             mesh=mesh)
         else:
             r = fit_frame(obs_k, settings, jax.tree_util.tree_map(lambda a: a[0], d),
                           jnp.asarray(start_u[0], dtype), jnp.asarray(start_pose[0], dtype))
