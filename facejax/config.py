@@ -139,7 +139,7 @@ default)::
     method = "gradient"             # gradient, transducer or hybrid (network, then gradient)
     solver = "box_gauss_newton"     # box_gauss_newton, levenberg_marquardt, lbfgsb, ...
     max_steps = 8                   # solver iterations per frame
-    sequence_steps = 60             # sequence mode: LBFGSB iterations over the whole clip
+    sequence_steps = 8              # sequence mode: Gauss–Newton steps over the whole clip
     tol = 1e-05                     # solver tolerance (relative)
     kkt_tol = 0.2                   # converged: projected gradient below (px² per unit)
     l2_weight = 0.001               # L2 regularisation of the activations
@@ -712,7 +712,7 @@ class FitConfig(Section):
                     "lbfgsb", "projected_gradient"] = _f(
         "box_gauss_newton", "box_gauss_newton, levenberg_marquardt, lbfgsb, ...")
     max_steps: int = _f(8, "solver iterations per frame", Interval(1, 10**6))
-    sequence_steps: int = _f(60, "sequence mode: LBFGSB iterations over the whole clip",
+    sequence_steps: int = _f(8, "sequence mode: Gauss–Newton steps over the whole clip",
                              Interval(1, 10**6))
     tol: float = _f(1e-5, "solver tolerance (relative)", POSITIVE)
     kkt_tol: float = _f(0.2, "converged: projected gradient below (px² per unit)",

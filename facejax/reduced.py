@@ -57,8 +57,8 @@ _FIELDS = ("origin", "basis", "singular", "stiffness_inv")
 class ReducedBasis(eqx.Module):
     """origin (nfree, 3) m: the neutral face; basis (nfree, 3, r): orthonormal displacement
     modes (‖Φ q‖ = ‖q‖, so q is in metres); singular (r,): the snapshot singular values kept;
-    stiffness_inv (r, r) m/N: inverse of the reduced Hessian at the neutral face (the Newton
-    matrix of the chord iterations and the preconditioner of the tangent solves)."""
+    stiffness_inv (r, r) m/N: inverse of the reduced Hessian at the neutral face (the initial
+    Newton matrix of the BFGS solves and the preconditioner of the tangent solves)."""
 
     origin: jax.Array
     basis: jax.Array
@@ -198,11 +198,12 @@ def tangent_stiffness_inv(model: FaceModel, rb: ReducedBasis, controls: Controls
                           q: jax.Array) -> jax.Array:
     """(r, r) m/N: the inverse reduced Hessian at ``(controls, q)``, made positive definite.
 
-    The chord iterations of :func:`solve_reduced` converge at the rate ‖I − K₀⁻¹K‖, so the
+    A solve's first steps converge at the rate ‖I − K₀⁻¹K‖ of its initial matrix, so the
     neutral matrix (``rb.stiffness_inv``) is poor once expressions stiffen the biphasic
-    tissue (measured on level 0: happiness 0.8 from neutral stalls at ‖∂Π/∂q‖ ≈ 1e-2 N after
-    200 steps), while the Hessian at a nearby state converges in 4–5 steps. Fitting refreshes
-    it at each frame's warm start: ``eqx.tree_at(lambda b: b.stiffness_inv, rb, ...)``.
+    tissue (measured on level 0: a fixed neutral matrix left happiness 0.8 at ‖∂Π/∂q‖ ≈
+    1e-2 N after 200 steps), while the Hessian at a nearby state converges in 4–5 steps.
+    Fitting refreshes it at each frame's warm start:
+    ``eqx.tree_at(lambda b: b.stiffness_inv, rb, ...)``.
     Eigenvalues below 1e-3 of the largest are raised to it (a descent direction even where
     active muscles soften the energy). Assembled by :func:`reduced_hessian` (~80 ms on level 0).
     """

@@ -289,24 +289,28 @@ def test_frame_cost_gradient_matches_finite_differences(small_observer):
 
 
 @pytest.mark.slow
-def test_sequence_cost_gradient_matches_finite_differences(small_observer):
+def test_sequence_jacobian_matches_finite_differences(small_observer):
+    """The rollout's explicit forward sensitivities against central differences of the
+    converged rollout's residual, for a muscle, the jaw and a lid at three frames."""
     from facejax.fit.frame import FitSettings
     from facejax.fit.observe import NFIT
-    from facejax.fit.sequence import reduced_dynamics, sequence_cost
+    from facejax.fit.sequence import reduced_dynamics, sequence_jacobian, sequence_residual
 
     obs = small_observer
     dyn = reduced_dynamics(obs, 1 / 30)
     carry0 = (jnp.zeros(6), jnp.zeros(6), jnp.zeros(obs.model.muscles.nmuscle))
     rng = np.random.default_rng(4)
     exc = jnp.asarray(rng.uniform(0.02, 0.1, (3, NFIT))).at[:, 35].set(0.02)
-    poses = jnp.zeros((3, 6)).at[:, 5].set(0.0)
+    poses = jnp.zeros((3, 6))
     target = jnp.asarray(rng.uniform(100, 150, (3, 68, 2)))
     args = (obs, dyn, carry0, FitSettings(), target, jnp.ones((3, 68)), poses)
-    g = jax.grad(sequence_cost)(exc, *args)
-    for k, i, h in ((0, 2, 1e-5), (2, 9, 1e-5), (1, 35, 1e-6)):
+    r, jac = sequence_jacobian(exc, *args)
+    assert np.allclose(r, sequence_residual(exc, *args), atol=1e-12)
+    for k, i, h in ((0, 2, 1e-5), (2, 9, 1e-5), (1, 35, 1e-6), (1, 37, 1e-6)):
         e = jnp.zeros_like(exc).at[k, i].set(h)
-        fd = (sequence_cost(exc + e, *args) - sequence_cost(exc - e, *args)) / (2 * h)
-        assert float(g[k, i]) == pytest.approx(float(fd), rel=1e-5, abs=1e-8), (k, i)
+        fd = (sequence_residual(exc + e, *args) - sequence_residual(exc - e, *args)) / (2 * h)
+        col = jac[:, k * NFIT + i]
+        assert float(jnp.max(jnp.abs(col - fd))) <= 1e-5 * float(jnp.max(jnp.abs(fd))), (k, i)
 
 
 def test_fit_solver_names_agree_with_the_config_schema():

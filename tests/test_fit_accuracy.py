@@ -90,9 +90,7 @@ def test_tracked_video_features_recover_activations(tmp_path):
     assert rmse <= 0.06, (rmse, ident["unidentifiable"])
 
 
-@pytest.mark.slow  # a per-frame fit and a sequence fit of the same clip
-@pytest.mark.xfail(reason="not met yet: the sequence fit ends where the per-frame fit started "
-                   "it (excitation RMSE 0.0879 vs 0.0878, seed 877)", strict=False)
+@pytest.mark.slow  # a per-frame fit and a sequence fit of the same clip: minutes
 def test_sequence_fit_is_at_least_as_accurate_on_fast_onsets(tmp_path):
     """A 0.1 s onset at 10 fps: the tissue and activation dynamics lag the excitation, which
     only the sequence fit models. Scored against the excitations (the controls)."""

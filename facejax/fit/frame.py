@@ -78,7 +78,7 @@ class FitSettings:
 
     solver: str = "box_gauss_newton"
     max_steps: int = 8
-    sequence_steps: int = 60
+    sequence_steps: int = 8
     tol: float = 1e-5
     kkt_tol: float = 0.2  # px² per unit: converged when no 0.01 control step gains 0.002 px²
     l2_weight: float = 1e-3

@@ -9,14 +9,21 @@ into errors on fast onsets. Here the whole clip is simulated and its excitation 
   uv_k  = project(pose_k, points(q_k))
 
 backward Euler in the reduced coordinates (reduced mass M = Φᵀ M Φ, Rayleigh damping
-C = α M + τ K₀ with the neutral reduced stiffness K₀), each step solved by a fixed number of
-chord iterations with the constant matrix ``M/dt² + C/dt + K_k``, K_k the tangent stiffness at
-frame k's per-frame solution (near the rollout's state there) — a fixed map, so the
-gradient of the rollout is exact for the discrete model (reverse mode through ``lax.scan``, each
-step rematerialised by ``jax.checkpoint`` so memory grows with frames, not iterations). The
-excitations (frames × 38, in their bounds) minimise the summed per-frame cost of
-:mod:`facejax.fit.frame` plus temporal smoothness, by jaxopt L-BFGS-B, started from the
-per-frame solution; head poses are held at the per-frame fit's.
+C = α M + τ K₀ with the neutral reduced stiffness K₀), each step solved to convergence by
+Newton's method with the assembled step Hessian A_k = M/dt² + C/dt + K(q_k)
+(:func:`facejax.reduced.reduced_hessian`), back-tracked on the step's energy.
+
+The excitations (frames × 38, in their bounds) minimise the per-frame costs of
+:mod:`facejax.fit.frame` summed over the clip, plus temporal smoothness, by box-constrained
+Gauss–Newton started from the per-frame solution; head poses are held at the per-frame fit's.
+The rollout's Jacobian is exact and explicit, by forward sensitivities of the converged steps:
+
+  δa_k = α_k δa_{k−1} + β_k δe_k                            (activation dynamics)
+  A_k δq_k = (M/dt² + C/dt) δq_{k−1} + (M/dt) δq̇_{k−1} − ∂²Π/∂q∂u δu_k
+  δq̇_k = (δq_k − δq_{k−1}) / dt
+
+carried for every excitation at once in a ``lax.scan`` (r × frames·38 matrices: memory grows
+with the clip, not with solver iterations).
 """
 
 from __future__ import annotations
@@ -30,49 +37,46 @@ import jax.numpy as jnp
 import numpy as np
 
 from facejax.controls import face_controls
-from facejax.fit.frame import FitSettings
+from facejax.fit.frame import SPARSITY_EPS, FitSettings
 from facejax.fit.observe import (
+    FIT_INDEX,
     NFIT,
     Observer,
     fit_bounds,
     full_controls,
-    linearized_at,
     points_3d,
     project_points,
 )
+from facejax.integrate import backtrack
 from facejax.muscles import hill
-from facejax.reduced import reduced_energy
+from facejax.reduced import (
+    control_coupling,
+    coupling_columns,
+    positive_inverse,
+    reduced_energy,
+    reduced_hessian,
+)
 
-CHORD_STEPS = 8
-STEP_CAP = 2e-3  # m, the largest chord update
+NEWTON_STEPS = 8  # per frame; 2–4 reach the tolerance from the predictor
 
 
 class ReducedDynamics(eqx.Module):
-    """Reduced mass M_r, damping C_r (r, r) and the inverse of each step's Hessian at ``dt``:
-    ``step_inv`` (r, r) for every frame, or (nframe, r, r), one per frame."""
+    """Reduced mass M_r and damping C_r (r, r) at frame step ``dt`` (s)."""
 
     mass: jax.Array
     damping: jax.Array
-    step_inv: jax.Array
     dt: float = eqx.field(static=True)
 
 
-def reduced_dynamics(obs: Observer, dt: float, stiffness_inv=None) -> ReducedDynamics:
-    """The reduced dynamics at frame step ``dt``. ``stiffness_inv`` (nframe, r, r): the
-    tangent stiffness inverse near each frame's state (e.g. at the per-frame fit's solutions,
-    :func:`facejax.reduced.tangent_stiffness_inv`) for the chord iterations; default the
-    neutral one for every frame. (With the neutral matrix the uncapped-by-line-search chord
-    map overshoots where expressions stiffen the tissue: a fast-onset clip's rollout went to
-    NaN.)"""
+def reduced_dynamics(obs: Observer, dt: float) -> ReducedDynamics:
+    """The reduced dynamics of ``obs`` at frame step ``dt``: M_r = Φᵀ M Φ and
+    C_r = α M_r + τ K₀ (the full model's mass-proportional drag and spring damping, K₀ the
+    neutral reduced stiffness)."""
     model, rb = obs.model, obs.basis
     m = jnp.repeat(model.node_mass[:, None], 3, 1)[..., None]  # (nfree, 3, 1)
     mass = jnp.einsum("nkr,nks->rs", rb.basis * m, rb.basis)
     k0 = jnp.linalg.inv(rb.stiffness_inv)
-    damping = model.mass_damping * mass + model.damping_time * k0
-    kinv = rb.stiffness_inv if stiffness_inv is None else jnp.asarray(stiffness_inv)
-    step = mass / dt**2 + damping / dt + jnp.linalg.inv(kinv)
-    return ReducedDynamics(mass, damping,
-                           jnp.linalg.inv(0.5 * (step + jnp.swapaxes(step, -1, -2))), dt)
+    return ReducedDynamics(mass, model.mass_damping * mass + model.damping_time * k0, dt)
 
 
 def _excite(model, a, e, dt):
@@ -82,57 +86,119 @@ def _excite(model, a, e, dt):
     return u - (u - a) * jnp.exp(-dt / tau)
 
 
-def step(obs: Observer, dyn: ReducedDynamics, carry, e, step_inv):
-    """One frame: (q, q̇, a) → the next, for excitation ``e`` (NFIT,), with the chord matrix
-    ``step_inv`` (r, r)."""
+def _controls(obs, u):
+    return face_controls(obs.model, full_controls(u.astype(obs.basis.origin.dtype)))
+
+
+def step(obs: Observer, dyn: ReducedDynamics, carry, e):
+    """One frame: (q, q̇, a) → the next for excitation ``e`` (NFIT,), solved to convergence.
+    Returns the new carry and ``(q, u, A⁻¹)``: the state, the controls the tissue saw (muscles
+    after activation dynamics) and the inverse step Hessian at the solution."""
     q, qd, a = carry
     model, dt = obs.model, dyn.dt
     nm = model.muscles.nmuscle
     a = _excite(model, a, e[:nm], dt)
     u = e.at[:nm].set(a)
-    c = face_controls(model, full_controls(u))
+    c = _controls(obs, u)
     args = (model, obs.basis, c)
-    grad = jax.grad(reduced_energy)
+    pred = q + dt * qd
+    inertia = dyn.mass / dt**2 + dyn.damping / dt
+    floor = 16 * jnp.finfo(q.dtype).eps * jnp.max(jnp.abs(obs.basis.origin))
 
-    def energy_grad(z):
-        dz = z - q
-        inertia = dyn.mass @ (dz - dt * qd) / dt**2
-        return inertia + dyn.damping @ dz / dt + grad(z, args)
+    def energy(z):
+        dp, dz = z - pred, z - q
+        return (0.5 * dp @ dyn.mass @ dp / dt**2 + 0.5 * dz @ dyn.damping @ dz / dt
+                + reduced_energy(z, args))
 
-    def chord(z, _):
-        dz = step_inv @ energy_grad(z)
-        # A trust cap: far from the linearisation point a chord update can overshoot and, with
-        # no back-tracking (it would make the map non-differentiable), run away.
-        n = jnp.sqrt(jnp.sum(dz * dz) + 1e-30)
-        return z - dz * jnp.minimum(1.0, STEP_CAP / n), None
+    def ainv_at(z):
+        return positive_inverse(inertia + reduced_hessian(model, obs.basis, c, z), 1e-9)
 
-    q_new, _ = jax.lax.scan(chord, q + dt * qd, None, length=CHORD_STEPS)
-    return (q_new, (q_new - q) / dt, a), (q_new, u)
+    def cond(s):
+        return (s[2] < NEWTON_STEPS) & (s[3] > jnp.maximum(obs.solver.tol, floor))
+
+    def body(s):
+        z, _, k, _ = s
+        ainv = ainv_at(z)
+        d = backtrack(energy, z, ainv @ jax.grad(energy)(z))
+        return z - d, ainv, k + 1, jnp.max(jnp.abs(d))
+
+    r = q.shape[0]
+    z, _, _, _ = jax.lax.while_loop(cond, body, (pred, jnp.zeros((r, r), q.dtype),
+                                                 jnp.zeros((), jnp.int32),
+                                                 jnp.full((), jnp.inf, q.dtype)))
+    return (z, (z - q) / dt, a), (z, u, ainv_at(z))
 
 
-def _rollout(obs, dyn, carry0, excitations):
-    n, r = excitations.shape[0], dyn.mass.shape[0]
-    step_inv = jnp.broadcast_to(dyn.step_inv, (n, r, r))
-    body = jax.checkpoint(lambda c, x: step(obs, dyn, c, *x))
-    _, (qs, us) = jax.lax.scan(body, carry0, (excitations, step_inv))
+def _frame_residual(obs, s: FitSettings, u, q, pose, target, weight):
+    uv = project_points(obs, pose, points_3d(obs, u, q))
+    w = weight / jnp.maximum(jnp.sum(weight), 1e-12)
+    return ((uv - target) * jnp.sqrt(w)[:, None]).ravel()
+
+
+def _prior_residual(s: FitSettings, e):
+    """The regularisers of the excitations (nframe, NFIT) as one residual vector."""
+    parts = [jnp.sqrt(s.l2_weight) * e.ravel(),
+             (jnp.sqrt(s.sparsity_weight) * e / (e * e + SPARSITY_EPS**2) ** 0.25).ravel()]
+    if s.temporal_weight > 0:
+        parts.append(jnp.sqrt(s.temporal_weight) * (e[1:] - e[:-1]).ravel())
+    return jnp.concatenate(parts)
+
+
+@eqx.filter_jit
+def rollout(obs: Observer, dyn: ReducedDynamics, carry0, excitations):
+    """``(qs (nframe, r), us (nframe, NFIT))``: the converged rollout of ``excitations``."""
+    _, (qs, us, _) = jax.lax.scan(lambda c, e: step(obs, dyn, c, e), carry0, excitations)
     return qs, us
 
 
-def sequence_cost(excitations, obs, dyn, carry0, s: FitSettings, target, weight, poses):
-    """Σ_k (mean weighted px² of frame k) + regularisers + temporal smoothness."""
-    qs, us = _rollout(obs, dyn, carry0, excitations)
+@eqx.filter_jit
+def sequence_residual(e, obs, dyn, carry0, s: FitSettings, target, weight, poses):
+    """The stacked residual of the clip: every frame's weighted px error of the rollout of
+    ``e`` (nframe, NFIT), then the regularisers (its squared norm is the sequence cost)."""
+    qs, us = rollout(obs, dyn, carry0, e)
+    data = jax.vmap(lambda u, q, p, t, w: _frame_residual(obs, s, u, q, p, t, w))(
+        us, qs, poses, target, weight)
+    return jnp.concatenate([data.ravel(), _prior_residual(s, e)])
 
-    def frame_cost(u, q, pose, tgt, w):
-        uv = project_points(obs, pose, points_3d(obs, u, q))
-        w = w / jnp.maximum(jnp.sum(w), 1e-12)
-        return jnp.sum(w[:, None] * (uv - tgt) ** 2)
 
-    data = jnp.sum(jax.vmap(frame_cost)(us, qs, poses, target, weight))
-    e = excitations
-    reg = (s.l2_weight * jnp.sum(e * e)
-           + s.sparsity_weight * jnp.sum(e * e / jnp.sqrt(e * e + 0.02**2)))
-    smooth = s.temporal_weight * jnp.sum((e[1:] - e[:-1]) ** 2)
-    return data + reg + smooth
+@eqx.filter_jit
+def sequence_jacobian(e, obs, dyn, carry0, s: FitSettings, target, weight, poses):
+    """``(residual, Jacobian (m, nframe·NFIT))`` of :func:`sequence_residual` at ``e``, the
+    Jacobian by forward sensitivities of the converged steps (see the module docstring)."""
+    model, dt = obs.model, dyn.dt
+    nframe, nm = e.shape[0], model.muscles.nmuscle
+    n = nframe * NFIT
+    select = jnp.asarray(coupling_columns(model)[:, None] == FIT_INDEX[None, :], e.dtype)
+    inertia = dyn.mass / dt**2 + dyn.damping / dt
+
+    def frame(carry, xs):
+        state, sq, sqd, sa = carry
+        k, pose, tgt, w = xs
+        ek = e[k]
+        new_state, (q, u, ainv) = step(obs, dyn, state, ek)
+        a_prev = state[2]
+        alpha = jax.jvp(lambda a: _excite(model, a, ek[:nm], dt), (a_prev,),
+                        (jnp.ones_like(a_prev),))[1]
+        beta = jax.jvp(lambda x: _excite(model, a_prev, x, dt), (ek[:nm],),
+                       (jnp.ones_like(a_prev),))[1]
+        de = jax.nn.one_hot(k * NFIT + jnp.arange(NFIT), n, dtype=e.dtype)  # (NFIT, n)
+        da = alpha[:, None] * sa + beta[:, None] * de[:nm]
+        du = jnp.concatenate([da, de[nm:]])
+        coupling = control_coupling(model, obs.basis, _controls(obs, u), q) @ select
+        dq = ainv @ (inertia @ sq + dyn.mass @ sqd / dt - coupling @ du)
+        res = lambda uu, qq: _frame_residual(obs, s, uu, qq, pose, tgt, w)  # noqa: E731
+        jac = jax.jacfwd(res)(u, q) @ du + jax.jacfwd(res, argnums=1)(u, q) @ dq
+        return (new_state, dq, (dq - sq) / dt, da), (res(u, q), jac)
+
+    r = obs.basis.rank
+    zeros = (jnp.zeros((r, n), e.dtype), jnp.zeros((r, n), e.dtype),
+             jnp.zeros((nm, n), e.dtype))
+    _, (data, jac) = jax.lax.scan(frame, (carry0, *zeros),
+                                  (jnp.arange(nframe), poses, target, weight))
+    prior = _prior_residual(s, e)
+    prior_jac = jax.jacfwd(lambda x: _prior_residual(s, x))(e).reshape(-1, n)
+    return (jnp.concatenate([data.ravel(), prior]),
+            jnp.concatenate([jac.reshape(-1, n), prior_jac]))
 
 
 @dataclasses.dataclass
@@ -148,9 +214,11 @@ class SequenceFit:
 
 
 def fit_sequence(obs: Observer, uv, confidence, poses, frame_fit, fps: float,
-                 settings: FitSettings | None = None, max_steps: int = 60) -> SequenceFit:
+                 settings: FitSettings | None = None, max_steps: int = 8) -> SequenceFit:
     """Fit the excitation sequence of a clip from its per-frame fit ``frame_fit``
-    (a :class:`~facejax.fit.frame.FrameFit`: the start and frame 0's state)."""
+    (a :class:`~facejax.fit.frame.FrameFit`: the start and frame 0's state) by box-constrained
+    Gauss–Newton on the rollout (at most ``max_steps`` steps, each one rollout with its
+    sensitivities and a back-tracked line search of rollouts)."""
     import warnings
 
     with warnings.catch_warnings():
@@ -159,33 +227,55 @@ def fit_sequence(obs: Observer, uv, confidence, poses, frame_fit, fps: float,
 
     settings = FitSettings() if settings is None else settings
     dtype = obs.basis.origin.dtype
-    dt = 1.0 / fps
-    kinv = jnp.stack([linearized_at(obs, jnp.asarray(u, dtype), jnp.asarray(q, dtype)).basis
-                      .stiffness_inv for u, q in zip(frame_fit.u, frame_fit.q, strict=True)])
-    dyn = reduced_dynamics(obs, dt, kinv)
+    dyn = reduced_dynamics(obs, 1.0 / fps)
     nm = obs.model.muscles.nmuscle
     carry0 = (jnp.asarray(frame_fit.q[0], dtype), jnp.zeros(obs.basis.rank, dtype),
               jnp.asarray(frame_fit.u[0, :nm], dtype))
-    lo, hi = (jnp.broadcast_to(jnp.asarray(b, dtype), (len(uv), NFIT)) for b in fit_bounds())
-    args = (obs, dyn, carry0, jnp.asarray(uv, dtype), jnp.asarray(confidence, dtype),
+    lo, hi = (np.broadcast_to(b, (len(uv), NFIT)).ravel() for b in fit_bounds())
+    args = (obs, dyn, carry0, settings, jnp.asarray(uv, dtype), jnp.asarray(confidence, dtype),
             jnp.asarray(poses, dtype))
+    qp = jaxopt.BoxCDQP(maxiter=500, tol=1e-10)
+    solve_qp = jax.jit(lambda h, g, lo_d, hi_d: qp.run(jnp.zeros_like(g), params_obj=(h, g),
+                                                       params_ineq=(lo_d, hi_d)).params)
 
-    def cost(e, obs, dyn, carry0, *data):  # the settings are static: closed over, not traced
-        return sequence_cost(e, obs, dyn, carry0, settings, *data)
-
-    solver = jaxopt.LBFGSB(fun=cost, maxiter=max_steps, tol=settings.tol)
-    run = eqx.filter_jit(lambda e0, *a: solver.run(e0, (lo, hi), *a))
     t = time.perf_counter()
-    res = run(jnp.asarray(frame_fit.u, dtype), *args)
-    e = res.params
-    qs, us = eqx.filter_jit(_rollout)(obs, dyn, carry0, e)
+    e = np.clip(np.asarray(frame_fit.u, np.float64), lo.reshape(-1, NFIT), hi.reshape(-1, NFIT))
+    r, jac = (np.asarray(a, np.float64) for a in sequence_jacobian(jnp.asarray(e, dtype), *args))
+    f = float(r @ r)
+    steps, converged = 0, False
+    while steps < max_steps and not converged:
+        g = jac.T @ r
+        h = jac.T @ jac
+        h += 1e-9 * np.trace(h) / len(h) * np.eye(len(h))
+        d = np.asarray(solve_qp(h, g, lo - e.ravel(), hi - e.ravel()), np.float64)
+        predicted = -(2 * g @ d + d @ h @ d)
+        if predicted <= settings.tol * f:
+            converged = True
+            break
+        t_step, accepted = 1.0, False
+        while t_step > 1e-3:
+            e_try = e + t_step * d.reshape(e.shape)
+            r_try = np.asarray(sequence_residual(jnp.asarray(e_try, dtype), *args), np.float64)
+            f_try = float(r_try @ r_try)
+            if f_try <= f + 1e-4 * t_step * 2 * (g @ d):
+                accepted = True
+                break
+            t_step *= 0.5
+        steps += 1
+        if not accepted:
+            break
+        converged = f - f_try <= settings.tol * f
+        e = e_try
+        r, jac = (np.asarray(a, np.float64)
+                  for a in sequence_jacobian(jnp.asarray(e, dtype), *args))
+        f = float(r @ r)
+    qs, us = rollout(obs, dyn, carry0, jnp.asarray(e, dtype))
     sec = time.perf_counter() - t
     uvs = jax.vmap(lambda u, q, p: project_points(obs, p, points_3d(obs, u, q)))(
         us, qs, jnp.asarray(poses, dtype))
     err = np.linalg.norm(np.asarray(uvs) - uv, axis=-1)
     m = confidence > 0
     res_px = np.sum(np.where(m, err, 0), 1) / np.maximum(m.sum(1), 1)
-    return SequenceFit(excitation=np.asarray(e, np.float64), activation=np.asarray(us, np.float64),
+    return SequenceFit(excitation=e, activation=np.asarray(us, np.float64),
                        q=np.asarray(qs, np.float64), pose=np.asarray(poses, np.float64),
-                       residual_px=res_px, iterations=int(res.state.iter_num),
-                       converged=bool(res.state.error <= settings.tol), seconds=sec)
+                       residual_px=res_px, iterations=steps, converged=converged, seconds=sec)
