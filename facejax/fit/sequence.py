@@ -114,22 +114,19 @@ def step(obs: Observer, dyn: ReducedDynamics, carry, e):
         return positive_inverse(inertia + reduced_hessian(model, obs.basis, c, z), 1e-9)
 
     def cond(s):
-        return (s[2] < NEWTON_STEPS) & (s[3] > jnp.maximum(obs.solver.tol, floor))
+        return (s[1] < NEWTON_STEPS) & (s[2] > jnp.maximum(obs.solver.tol, floor))
 
     def body(s):
-        z, _, k, _ = s
-        ainv = ainv_at(z)
-        d = backtrack(energy, z, ainv @ jax.grad(energy)(z))
-        return z - d, ainv, k + 1, jnp.max(jnp.abs(d))
+        z, k, _ = s
+        d = backtrack(energy, z, ainv_at(z) @ jax.grad(energy)(z))
+        return z - d, k + 1, jnp.max(jnp.abs(d))
 
-    r = q.shape[0]
-    z, _, _, _ = jax.lax.while_loop(cond, body, (pred, jnp.zeros((r, r), q.dtype),
-                                                 jnp.zeros((), jnp.int32),
-                                                 jnp.full((), jnp.inf, q.dtype)))
+    z, _, _ = jax.lax.while_loop(cond, body, (pred, jnp.zeros((), jnp.int32),
+                                             jnp.full((), jnp.inf, q.dtype)))
     return (z, (z - q) / dt, a), (z, u, ainv_at(z))
 
 
-def _frame_residual(obs, s: FitSettings, u, q, pose, target, weight):
+def _frame_residual(obs, u, q, pose, target, weight):
     uv = project_points(obs, pose, points_3d(obs, u, q))
     w = weight / jnp.maximum(jnp.sum(weight), 1e-12)
     return ((uv - target) * jnp.sqrt(w)[:, None]).ravel()
@@ -156,7 +153,7 @@ def sequence_residual(e, obs, dyn, carry0, s: FitSettings, target, weight, poses
     """The stacked residual of the clip: every frame's weighted px error of the rollout of
     ``e`` (nframe, NFIT), then the regularisers (its squared norm is the sequence cost)."""
     qs, us = rollout(obs, dyn, carry0, e)
-    data = jax.vmap(lambda u, q, p, t, w: _frame_residual(obs, s, u, q, p, t, w))(
+    data = jax.vmap(lambda u, q, p, t, w: _frame_residual(obs, u, q, p, t, w))(
         us, qs, poses, target, weight)
     return jnp.concatenate([data.ravel(), _prior_residual(s, e)])
 
@@ -186,7 +183,7 @@ def sequence_jacobian(e, obs, dyn, carry0, s: FitSettings, target, weight, poses
         du = jnp.concatenate([da, de[nm:]])
         coupling = control_coupling(model, obs.basis, _controls(obs, u), q) @ select
         dq = ainv @ (inertia @ sq + dyn.mass @ sqd / dt - coupling @ du)
-        res = lambda uu, qq: _frame_residual(obs, s, uu, qq, pose, tgt, w)  # noqa: E731
+        res = lambda uu, qq: _frame_residual(obs, uu, qq, pose, tgt, w)  # noqa: E731
         jac = jax.jacfwd(res)(u, q) @ du + jax.jacfwd(res, argnums=1)(u, q) @ dq
         return (new_state, dq, (dq - sq) / dt, da), (res(u, q), jac)
 

@@ -52,7 +52,7 @@ class CompareSettings:
     """frames: fitted frames per condition (``clips`` clips); samples: extra transducer-only
     frames per condition; steps: frames per keyframe segment; conditions: which to run."""
 
-    frames: int = 2
+    frames: int = 12
     clips: int = 1
     samples: int = 48
     steps: int = 3
