@@ -80,13 +80,11 @@ def points_batch(obs: Observer, kinv: jax.Array, u: jax.Array,
                  solver: BFGSSolver = DEFAULT_SOLVER):
     """``(points (B, n, 3) m, update sizes (B,), iterations (B,))``: the face-frame feature
     points at the equilibria of controls ``u`` (B, NFIT), each solved from the neutral face —
-    the generator's one jitted solve, vmapped over the batch (the head pose only enters the
-    projection).
+    the generator's one jitted solve (the head pose only enters the projection).
 
-    A vmap of these BFGS loops once hung XLA:CPU (jax 0.10.2; chunk 36 of
-    configs/transducer.toml, with an earlier private copy of the loop), so the samples were
-    solved one after the other. With :func:`facejax.reduced.bfgs_equilibrium` and the CLI's
-    XLA flags that chunk now runs vmapped in pairs at 0.3–0.9 s each on 2 cores."""
+    The samples are solved one after the other (``lax.map``), not vmapped: XLA:CPU (jax 0.10.2)
+    hung, spinning, on a vmap of two of these BFGS loops (chunk 36 of configs/transducer.toml,
+    reproducible beyond ~20 iterations), while each alone finishes in a second."""
     dtype = obs.basis.origin.dtype
     q0 = jnp.zeros(obs.basis.rank, dtype)
 
@@ -95,7 +93,7 @@ def points_batch(obs: Observer, kinv: jax.Array, u: jax.Array,
         q, _, size, k = _bfgs(obs, a, q0, kinv, solver)
         return points_3d(obs, a, q), size, k
 
-    return jax.vmap(one)(u)
+    return jax.lax.map(one, u)
 
 
 @eqx.filter_jit
@@ -131,6 +129,6 @@ def observe_clip(obs: Observer, kinv: jax.Array, u: jax.Array, pose: jax.Array,
 def observe_clips(obs: Observer, kinv: jax.Array, u: jax.Array, pose: jax.Array,
                   solver: BFGSSolver = DEFAULT_SOLVER, warm: bool = True):
     """:func:`observe_clip` of a batch of clips ``u`` (B, T, NFIT), ``pose`` (B, T, 6): the
-    generator's one jitted batch function (clips one after the other, each a warm-started
-    scan)."""
+    generator's one jitted batch function (clips one after the other, see
+    :func:`points_batch`)."""
     return jax.lax.map(lambda ap: observe_clip(obs, kinv, ap[0], ap[1], solver, warm), (u, pose))
