@@ -58,19 +58,25 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_sharded_equals_unsharded_on_4_cpu_devices(tmp_path):
+def _run_on_4_cpu_devices(tmp_path, script: str, timeout: int) -> dict:
+    """Run ``script`` (formatted with the tests folder) in a fresh process that sees 4 CPU
+    devices; its last stdout line is JSON."""
+    import json
+
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
                         ).strip()
     env["JAX_PLATFORMS"] = "cpu"
-    script = tmp_path / "sharded.py"
-    script.write_text(SCRIPT.format(tests=str(ROOT / "tests")))
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env,
-                       cwd=ROOT, timeout=300)
+    path = tmp_path / "on_4_devices.py"
+    path.write_text(script.format(tests=str(ROOT / "tests")))
+    r = subprocess.run([sys.executable, str(path)], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=timeout)
     assert r.returncode == 0, r.stderr[-3000:]
-    import json
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
-    out = json.loads(r.stdout.strip().splitlines()[-1])
+
+def test_sharded_equals_unsharded_on_4_cpu_devices(tmp_path):
+    out = _run_on_4_cpu_devices(tmp_path, SCRIPT, 300)
     assert out["shape"] == out["plain_shape"] and out["shape"][0] == 6
     assert out["moved"] > 1e-5, out  # the pushes really differ
     assert out["err"] <= TOL, out
@@ -141,17 +147,6 @@ FIT_SCRIPT = textwrap.dedent("""
 
 @pytest.mark.slow  # two compilations of the batched frame fit: about a minute on 2 cores
 def test_batched_fit_sharded_over_4_cpu_devices_equals_one_device(tmp_path):
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
-                        ).strip()
-    env["JAX_PLATFORMS"] = "cpu"
-    script = tmp_path / "fit_sharded.py"
-    script.write_text(FIT_SCRIPT.format(tests=str(ROOT / "tests")))
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env,
-                       cwd=ROOT, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
-    import json
-
-    out = json.loads(r.stdout.strip().splitlines()[-1])
+    out = _run_on_4_cpu_devices(tmp_path, FIT_SCRIPT, 600)
     assert out["err"] <= TOL, out
     assert out["jaw_err"] < 1e-3 and out["residual_px"] < 0.05, out  # the fits are real

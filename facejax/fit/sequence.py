@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 
 import equinox as eqx
 import jax
@@ -198,6 +199,17 @@ def sequence_jacobian(e, obs, dyn, carry0, s: FitSettings, target, weight, poses
             jnp.concatenate([jac.reshape(-1, n), prior_jac]))
 
 
+@jax.jit
+def _box_qp(h, g, lo, hi):
+    """argmin ½ dᵀ h d + gᵀ d (the Gauss–Newton model of the cost, halved) within lo ≤ d ≤ hi."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import jaxopt
+
+    qp = jaxopt.BoxCDQP(maxiter=500, tol=1e-10)
+    return qp.run(jnp.zeros_like(g), params_obj=(h, g), params_ineq=(lo, hi)).params
+
+
 @dataclasses.dataclass
 class SequenceFit:
     excitation: np.ndarray  # (nframe, NFIT): the fitted controls (muscles: excitations)
@@ -216,12 +228,6 @@ def fit_sequence(obs: Observer, uv, confidence, poses, frame_fit, fps: float,
     (a :class:`~facejax.fit.frame.FrameFit`: the start and frame 0's state) by box-constrained
     Gauss–Newton on the rollout (at most ``max_steps`` steps, each one rollout with its
     sensitivities and a back-tracked line search of rollouts)."""
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import jaxopt
-
     settings = FitSettings() if settings is None else settings
     dtype = obs.basis.origin.dtype
     dyn = reduced_dynamics(obs, 1.0 / fps)
@@ -231,9 +237,6 @@ def fit_sequence(obs: Observer, uv, confidence, poses, frame_fit, fps: float,
     lo, hi = (np.broadcast_to(b, (len(uv), NFIT)).ravel() for b in fit_bounds())
     args = (obs, dyn, carry0, settings, jnp.asarray(uv, dtype), jnp.asarray(confidence, dtype),
             jnp.asarray(poses, dtype))
-    qp = jaxopt.BoxCDQP(maxiter=500, tol=1e-10)
-    solve_qp = jax.jit(lambda h, g, lo_d, hi_d: qp.run(jnp.zeros_like(g), params_obj=(h, g),
-                                                       params_ineq=(lo_d, hi_d)).params)
 
     t = time.perf_counter()
     e = np.clip(np.asarray(frame_fit.u, np.float64), lo.reshape(-1, NFIT), hi.reshape(-1, NFIT))
@@ -244,7 +247,7 @@ def fit_sequence(obs: Observer, uv, confidence, poses, frame_fit, fps: float,
         g = jac.T @ r
         h = jac.T @ jac
         h += 1e-9 * np.trace(h) / len(h) * np.eye(len(h))
-        d = np.asarray(solve_qp(h, g, lo - e.ravel(), hi - e.ravel()), np.float64)
+        d = np.asarray(_box_qp(h, g, lo - e.ravel(), hi - e.ravel()), np.float64)
         predicted = -(2 * g @ d + d @ h @ d)
         if predicted <= settings.tol * f:
             converged = True
