@@ -8,12 +8,12 @@ Trains the config's transducer (``[transducer]``; or uses ``--transducer`` / ``f
 a trained folder), then on each condition — in_distribution, unseen_au_pairs, other_face,
 wide_pose, more_noise (:mod:`facejax.transducer.compare`) — scores the transducer, the gradient
 fit (``[fit]``, :func:`facejax.fit.frame.fit_frames`) and the hybrid (the transducer's
-prediction as the fit's initial guess) on ``--frames`` synthetic clip frames with ground truth,
-and the transducer alone on ``--samples`` more. Writes into ``--out`` (atomically):
+prediction as the fit's initial guess) on ``compare.frames`` synthetic clip frames with ground
+truth, and the transducer alone on ``compare.samples`` more (the flags override the config's
+``[compare]``). Writes into ``--out`` (atomically):
 ``comparison.csv``, ``comparison.md`` (the table and who wins where), ``comparison.png``,
 ``summary.json``, the transducer (``transducer/``, when trained here) and ``config.toml``.
-The same runs as ``facejax run configs/transducer_vs_gradient.toml`` (kind ``compare``, with
-the default frames and samples).
+The same runs as ``facejax run configs/transducer_vs_gradient.toml`` (kind ``compare``).
 """
 
 from __future__ import annotations
@@ -39,31 +39,35 @@ def main(argv=None) -> int:
     from facejax.commands.common import check_out, progress
     from facejax.config import apply_overrides, config_to_dict, dump_toml, load_config
     from facejax.errors import FacejaxError
-    from facejax.transducer.compare import CONDITIONS, CompareSettings, compare_into
+    from facejax.transducer.compare import compare_into
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, metavar="DIR")
     ap.add_argument("--config", default=str(DEFAULT_CONFIG), metavar="FILE")
     ap.add_argument("--transducer", metavar="DIR", help="a trained transducer folder")
-    ap.add_argument("--frames", type=int, default=CompareSettings.frames,
-                    help="fitted frames per condition")
-    ap.add_argument("--samples", type=int, default=CompareSettings.samples,
-                    help="extra transducer-only frames per condition")
-    ap.add_argument("--conditions", default=",".join(CONDITIONS))
+    ap.add_argument("--frames", type=int, help="fitted frames per condition (default: the "
+                                                "config's compare.frames)")
+    ap.add_argument("--samples", type=int, help="extra transducer-only frames per condition "
+                                                "(default: compare.samples)")
+    ap.add_argument("--conditions", help="comma-separated conditions (default: "
+                                         "compare.conditions)")
     ap.add_argument("--force", action="store_true")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config)
         if args.transducer:
             cfg = apply_overrides(cfg, {"fit.transducer": args.transducer}, "--transducer")
-        settings = CompareSettings(frames=args.frames, samples=args.samples,
-                                   conditions=tuple(c for c in args.conditions.split(",") if c))
+        flags = {"compare.frames": args.frames, "compare.samples": args.samples,
+                 "compare.conditions": None if args.conditions is None else
+                 [c for c in args.conditions.split(",") if c]}
+        cfg = apply_overrides(cfg, {k: v for k, v in flags.items() if v is not None},
+                              "compare_transducer.py flags")
         out = Path(args.out)
         check_out(out, args.force)
         console = Console(stderr=True)
         with progress(console) as prog, atomic_path(out) as tmp:
             tmp.mkdir(parents=True)
-            m = compare_into(tmp, cfg, prog, settings)
+            m = compare_into(tmp, cfg, prog)
             write_text(tmp / "config.toml", dump_toml(cfg))
             write_json(tmp / "config.json", config_to_dict(cfg))
     except FacejaxError as err:

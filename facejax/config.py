@@ -1,6 +1,6 @@
 """One typed config schema for every facejax command (TOML, YAML or JSON files).
 
-A config file has up to twelve sections and a ``[sweep]`` table; every key is optional and has
+A config file has up to thirteen sections and a ``[sweep]`` table; every key is optional and has
 the default listed below, so an empty file is a valid config. Values are checked strictly:
 unknown sections and keys, wrong types and out-of-range values are a
 :class:`~facejax.errors.FacejaxError` whose one line says where and what,
@@ -76,25 +76,22 @@ default)::
     # Time integration and the quasi-static solve (facejax.integrate).
     [integrator]
     kind = "implicit"                   # explicit (symplectic Euler) or implicit (backward Euler)
-    substeps = 1                        # steps per video frame: dt = 1 / (video.fps * substeps)
-    checkpoint = false                  # rematerialise frames in the backward pass (less memory)
+    substeps = 1                        # steps per frame (explicit: at least the stable count)
     dtype = "float32"                   # float precision of the simulation
-    newton_steps = 4                    # implicit: Newton iterations per step
+    newton_steps = 3                    # implicit: Newton iterations per step
     tol = 1e-08                         # implicit: Newton update tolerance, m
-    cg_rtol = 0.001                     # implicit: relative CG tolerance
-    cg_max_steps = 100                  # implicit: CG iterations per Newton step
+    cg_rtol = 0.01                      # implicit: relative CG tolerance
+    cg_max_steps = 60                   # implicit: CG iterations per Newton step
     equilibrium_newton_steps = 20       # equilibrium: Newton iterations
     equilibrium_tol = 1e-09             # equilibrium: Newton update tolerance, m
     equilibrium_cg_rtol = 1e-05         # equilibrium: relative CG tolerance
     equilibrium_cg_max_steps = 500      # equilibrium: CG iterations per Newton step
 
-    # Facial muscles: Hill-type curves and activation dynamics (facejax.muscles).
+    # Facial muscles: strength and activation dynamics (facejax.muscles; DeGroote-Fregly
     [muscles]
-    curves = "degroote"     # Hill curves: degroote (DeGroote-Fregly 2016) or mujoco
-    tau_act = 0.015         # activation time constant, s
-    tau_deact = 0.05        # deactivation time constant, s
-    act_smoothing = 0.1     # width of the smooth act/deact switch (excitation units)
-    fmax_scale = 1.0        # multiplies every muscle's maximal force
+    tau_act = 0.015     # activation time constant, s
+    tau_deact = 0.05    # deactivation time constant, s
+    fmax_scale = 1.0    # multiplies every muscle's maximal force
 
     # Pinhole camera on a sphere around the face (facejax.vision.camera.orbit_camera).
     [camera]
@@ -122,14 +119,14 @@ default)::
     # Feature tracking from video: pyramidal Lucas-Kanade (facejax track).
     [tracking]
     init = "auto"               # auto (camera.json beside the video), camera, facemark, file
-    window_size = 21            # LK search window side, px
+    window_size = 21            # template window side, odd px
     pyramid_levels = 3          # LK pyramid levels above the image
     max_iterations = 30         # LK iterations per level
     epsilon = 0.01              # LK convergence threshold, px
-    fb_threshold_px = 1.0       # forward-backward error above which a point is lost, px
-    min_confidence = 0.5        # points below this confidence are re-initialised or dropped
-    reinit = true               # re-initialise lost points
-    extra_points = 64           # skin points tracked beyond the 68 landmarks
+    fb_threshold_px = 2.0       # forward-backward error above which the flow fails, px
+    min_confidence = 0.2        # a point below this confidence counts as lost
+    reinit = true               # re-acquire lost points (else they stay at confidence 0)
+    extra_points = 80           # skin points tracked beyond the 68 landmarks
     # landmark_model = <none>   # OpenCV Facemark model file (init = facemark)
     # landmarks_file = <none>   # first-frame landmark file (init = file)
 
@@ -149,8 +146,6 @@ default)::
     pose = "joint"                  # head pose: joint (estimated) or given (head_pose.csv)
     warm_start = true               # start each frame from the previous frame's solution
     batch_frames = 1                # frames solved together with vmap
-    checkpoint = true               # sequence mode: gradient checkpointing of the rollout
-    uncertainty = true              # per-control standard deviations (Gauss-Newton Hessian)
     # level = <none>                # Loop level used inside the fit (none: face.level)
     # transducer = <none>           # trained transducer folder (method transducer, hybrid)
 
@@ -167,10 +162,21 @@ default)::
     validation_fraction = 0.1   # share of the samples held out for validation
     seed = 0                    # seed of sampling, initialisation and shuffling
     samples = 20000             # training samples generated by the simulator
+    vmap_width = 0              # equilibria vmapped together (0: 1 on CPU, 64 on GPU/TPU)
     sampler = "mixed"           # control sampler: mixed, au, uniform, expressions
     pose_range_deg = 15.0       # head-pose range of the samples, degrees
     feature_noise_px = 0.5      # feature noise added to the samples, px
     # dataset = <none>          # existing .npz dataset to train on (none: generate)
+
+    # Transducer vs gradient vs hybrid (facejax.transducer.compare; the compare kind).
+    [compare]
+    frames = 12     # fitted frames per condition
+    clips = 1       # clips the fitted frames are drawn from, per condition
+    samples = 48    # extra frames per condition scored by the transducer alone
+    steps = 3       # frames per keyframe segment of the test clips
+    # conditions: in_distribution, unseen_au_pairs, other_face, ...
+    conditions = ["in_distribution", "unseen_au_pairs", "other_face", "wide_pose", "more_noise"]
+    methods = ["transducer", "gradient", "hybrid"]  # methods compared: transducer, gradient, hybrid
 
     # The neck (facejax neck): the [neck] table of configs/neck_*.toml.
     [neck]
@@ -206,6 +212,8 @@ default)::
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import difflib
 import functools
@@ -435,12 +443,70 @@ def _fields(cls) -> tuple[tuple[dataclasses.Field, Any], ...]:
 # ----------------------------------------------------------------------------- sections
 
 
+# The keys read while a kind runs (facejax run reports the set keys it never read).
+_READS: contextvars.ContextVar[set[str] | None] = contextvars.ContextVar(
+    "facejax_config_reads", default=None)
+
+
+@functools.cache
+def _field_names(cls) -> frozenset[str]:
+    return frozenset(f.name for f in dataclasses.fields(cls))
+
+
+@contextlib.contextmanager
+def recording_reads():
+    """Within the block, every read of a section's key is recorded: yields the set of dotted
+    keys (``"fit.solver"``) read so far."""
+    reads: set[str] = set()
+    token = _READS.set(reads)
+    try:
+        yield reads
+    finally:
+        _READS.reset(token)
+
+
+@contextlib.contextmanager
+def _unrecorded():
+    token = _READS.set(None)
+    try:
+        yield
+    finally:
+        _READS.reset(token)
+
+
+def _without_recording(fn):
+    """``fn`` reads the whole config (validation, dumps): not the reads of a kind."""
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        with _unrecorded():
+            return fn(*args, **kwargs)
+
+    return call
+
+
+def unread_keys(cfg: Config, reads: set[str], always: tuple[str, ...] = ()) -> list[str]:
+    """The dotted keys of ``cfg`` set away from their default whose value was never in
+    ``reads`` (nor in ``always``): settings that had no effect."""
+    with _unrecorded():
+        return [f"{name}.{f.name}" for name, cls in SECTIONS.items()
+                for f, _ in _fields(cls)
+                if f"{name}.{f.name}" not in reads and f"{name}.{f.name}" not in always
+                and getattr(getattr(cfg, name), f.name) != f.default]
+
+
 @dataclasses.dataclass(frozen=True)
 class Section:
     """Base of the config sections: converts and checks every field on construction."""
 
     SECTION: ClassVar[str] = ""
 
+    def __getattribute__(self, name: str):
+        reads = _READS.get()
+        if reads is not None and name in _field_names(type(self)):
+            reads.add(f"{type(self).SECTION}.{name}")
+        return object.__getattribute__(self, name)
+
+    @_without_recording
     def __post_init__(self):
         for f, tp in _fields(type(self)):
             value = getattr(self, f.name)
@@ -556,32 +622,27 @@ class IntegratorConfig(Section):
     SECTION: ClassVar[str] = "integrator"
     kind: Literal["explicit", "implicit"] = _f(
         "implicit", "explicit (symplectic Euler) or implicit (backward Euler)")
-    substeps: int = _f(1, "steps per video frame: dt = 1 / (video.fps * substeps)",
+    substeps: int = _f(1, "steps per frame (explicit: at least the stable count)",
                        Interval(1, 10**6))
-    checkpoint: bool = _f(False, "rematerialise frames in the backward pass (less memory)")
     dtype: Literal["float32", "float64"] = _f("float32", "float precision of the simulation")
-    newton_steps: int = _f(4, "implicit: Newton iterations per step", Interval(1, 1000))
+    newton_steps: int = _f(3, "implicit: Newton iterations per step", Interval(1, 1000))
     tol: float = _f(1e-8, "implicit: Newton update tolerance, m", POSITIVE)
-    cg_rtol: float = _f(1e-3, "implicit: relative CG tolerance", FRACTION)
-    cg_max_steps: int = _f(100, "implicit: CG iterations per Newton step", Interval(1, 10**6))
+    cg_rtol: float = _f(1e-2, "implicit: relative CG tolerance", FRACTION)
+    cg_max_steps: int = _f(60, "implicit: CG iterations per Newton step", Interval(1, 10**6))
     equilibrium_newton_steps: int = _f(20, "equilibrium: Newton iterations", Interval(1, 1000))
     equilibrium_tol: float = _f(1e-9, "equilibrium: Newton update tolerance, m", POSITIVE)
     equilibrium_cg_rtol: float = _f(1e-5, "equilibrium: relative CG tolerance", FRACTION)
     equilibrium_cg_max_steps: int = _f(500, "equilibrium: CG iterations per Newton step",
                                        Interval(1, 10**6))
 
-    def dt(self, fps: float) -> float:
-        """The integrator step for frames at ``fps``, s."""
-        return 1.0 / (fps * self.substeps)
+    def integrator(self, model, fps: float):
+        """``(integrator, substeps)`` for frames at ``fps`` of ``model``
+        (:func:`facejax.simulation.make_integrator`)."""
+        from facejax.simulation import make_integrator
 
-    def integrator(self, fps: float):
-        """An :class:`~facejax.integrate.ExplicitEuler` or ``ImplicitEuler`` for ``fps``."""
-        from facejax.integrate import ExplicitEuler, ImplicitEuler
-
-        if self.kind == "explicit":
-            return ExplicitEuler(self.dt(fps))
-        return ImplicitEuler(self.dt(fps), newton_steps=self.newton_steps, tol=self.tol,
-                             cg_rtol=self.cg_rtol, cg_max_steps=self.cg_max_steps)
+        return make_integrator(model, self.kind, fps, self.substeps,
+                               newton_steps=self.newton_steps, tol=self.tol,
+                               cg_rtol=self.cg_rtol, cg_max_steps=self.cg_max_steps)
 
     def equilibrium_solver(self):
         """The :class:`~facejax.integrate.EquilibriumSolver` of this section."""
@@ -594,15 +655,12 @@ class IntegratorConfig(Section):
 
 @dataclasses.dataclass(frozen=True)
 class MusclesConfig(Section):
-    """Facial muscles: Hill-type curves and activation dynamics (facejax.muscles)."""
+    """Facial muscles: strength and activation dynamics (facejax.muscles; DeGroote-Fregly
+    force-length curves, whose integral is the muscle energy)."""
 
     SECTION: ClassVar[str] = "muscles"
-    curves: Literal["degroote", "mujoco"] = _f(
-        "degroote", "Hill curves: degroote (DeGroote-Fregly 2016) or mujoco")
     tau_act: float = _f(0.015, "activation time constant, s", POSITIVE)
     tau_deact: float = _f(0.05, "deactivation time constant, s", POSITIVE)
-    act_smoothing: float = _f(0.1, "width of the smooth act/deact switch (excitation units)",
-                              Interval(0.0, 1.0, False, True))
     fmax_scale: float = _f(1.0, "multiplies every muscle's maximal force", POSITIVE)
 
 
@@ -677,20 +735,28 @@ class TrackingConfig(Section):
     SECTION: ClassVar[str] = "tracking"
     init: Literal["auto", "camera", "facemark", "file"] = _f(
         "auto", "auto (camera.json beside the video), camera, facemark, file")
-    window_size: int = _f(21, "LK search window side, px", Interval(3, 255))
-    pyramid_levels: int = _f(3, "LK pyramid levels above the image", Interval(0, 8))
+    window_size: int = _f(21, "template window side, odd px", Interval(3, 255))
+    pyramid_levels: int = _f(3, "LK pyramid levels above the image", Interval(0, 6))
     max_iterations: int = _f(30, "LK iterations per level", Interval(1, 1000))
     epsilon: float = _f(0.01, "LK convergence threshold, px", POSITIVE)
-    fb_threshold_px: float = _f(1.0, "forward-backward error above which a point is lost, px",
+    fb_threshold_px: float = _f(2.0, "forward-backward error above which the flow fails, px",
                                 POSITIVE)
-    min_confidence: float = _f(0.5, "points below this confidence are re-initialised or dropped",
-                               UNIT)
-    reinit: bool = _f(True, "re-initialise lost points")
-    extra_points: int = _f(64, "skin points tracked beyond the 68 landmarks",
+    min_confidence: float = _f(0.2, "a point below this confidence counts as lost", UNIT)
+    reinit: bool = _f(True, "re-acquire lost points (else they stay at confidence 0)")
+    extra_points: int = _f(80, "skin points tracked beyond the 68 landmarks",
                            Interval(0, 100_000))
     landmark_model: str | None = _f(None, "OpenCV Facemark model file (init = facemark)",
                                     path=True)
     landmarks_file: str | None = _f(None, "first-frame landmark file (init = file)", path=True)
+
+    def tracker_settings(self):
+        """The :class:`~facejax.vision.track.TrackerSettings` of this section."""
+        from facejax.vision.track import TrackerSettings
+
+        return TrackerSettings(window=self.window_size, pyramid_levels=self.pyramid_levels,
+                               lk_iterations=self.max_iterations, lk_epsilon=self.epsilon,
+                               fb_max=self.fb_threshold_px, lost_confidence=self.min_confidence,
+                               reinit=self.reinit)
 
     def _check(self):
         if self.init == "facemark" and self.landmark_model is None:
@@ -726,8 +792,6 @@ class FitConfig(Section):
         "joint", "head pose: joint (estimated) or given (head_pose.csv)")
     warm_start: bool = _f(True, "start each frame from the previous frame's solution")
     batch_frames: int = _f(1, "frames solved together with vmap", Interval(1, 1 << 16))
-    checkpoint: bool = _f(True, "sequence mode: gradient checkpointing of the rollout")
-    uncertainty: bool = _f(True, "per-control standard deviations (Gauss-Newton Hessian)")
     level: int | None = _f(None, "Loop level used inside the fit (none: face.level)",
                            Interval(MIN_LEVEL, MAX_LEVEL))
     transducer: str | None = _f(None, "trained transducer folder (method transducer, hybrid)",
@@ -754,6 +818,8 @@ class TransducerConfig(Section):
                                     FRACTION)
     seed: int = _f(0, "seed of sampling, initialisation and shuffling", SEED)
     samples: int = _f(20000, "training samples generated by the simulator", Interval(1, 10**9))
+    vmap_width: int = _f(0, "equilibria vmapped together (0: 1 on CPU, 64 on GPU/TPU)",
+                         Interval(0, 1 << 16))
     sampler: Literal["mixed", "au", "uniform", "expressions"] = _f(
         "mixed", "control sampler: mixed, au, uniform, expressions")
     pose_range_deg: float = _f(15.0, "head-pose range of the samples, degrees",
@@ -765,6 +831,42 @@ class TransducerConfig(Section):
     def _check(self):
         if len(self.hidden) > 32:
             self._bad("hidden", "at most 32 hidden layers")
+
+
+COMPARE_CONDITIONS = ("in_distribution", "unseen_au_pairs", "other_face", "wide_pose",
+                      "more_noise")  # facejax.transducer.compare.CONDITIONS
+COMPARE_METHODS = ("transducer", "gradient", "hybrid")
+
+
+@dataclasses.dataclass(frozen=True)
+class CompareConfig(Section):
+    """Transducer vs gradient vs hybrid (facejax.transducer.compare; the compare kind)."""
+
+    SECTION: ClassVar[str] = "compare"
+    frames: int = _f(12, "fitted frames per condition", Interval(1, 10**6))
+    clips: int = _f(1, "clips the fitted frames are drawn from, per condition",
+                    Interval(1, 10**4))
+    samples: int = _f(48, "extra frames per condition scored by the transducer alone",
+                      Interval(0, 10**7))
+    steps: int = _f(3, "frames per keyframe segment of the test clips", Interval(1, 10**4))
+    conditions: tuple[Literal[COMPARE_CONDITIONS], ...] = _f(
+        COMPARE_CONDITIONS, "conditions: in_distribution, unseen_au_pairs, other_face, ...")
+    methods: tuple[Literal[COMPARE_METHODS], ...] = _f(
+        COMPARE_METHODS, "methods compared: transducer, gradient, hybrid")
+
+    def _check(self):
+        if not self.conditions:
+            self._bad("conditions", "at least one condition")
+        if not self.methods:
+            self._bad("methods", "at least one method")
+
+    def settings(self):
+        """The :class:`~facejax.transducer.compare.CompareSettings` of this section."""
+        from facejax.transducer.compare import CompareSettings
+
+        return CompareSettings(frames=self.frames, clips=self.clips, samples=self.samples,
+                               steps=self.steps, conditions=self.conditions,
+                               methods=self.methods)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -815,7 +917,7 @@ SECTIONS: dict[str, type[Section]] = {
     cls.SECTION: cls
     for cls in (ExperimentConfig, FaceConfig, TissueConfig, IntegratorConfig, MusclesConfig,
                 CameraConfig, VideoConfig, TrackingConfig, FitConfig, TransducerConfig,
-                NeckConfig, OutputConfig)
+                CompareConfig, NeckConfig, OutputConfig)
 }
 
 SWEEP_MODES = ("grid", "zip")
@@ -942,10 +1044,12 @@ class Config:
     tracking: TrackingConfig = _section(TrackingConfig)
     fit: FitConfig = _section(FitConfig)
     transducer: TransducerConfig = _section(TransducerConfig)
+    compare: CompareConfig = _section(CompareConfig)
     neck: NeckConfig = _section(NeckConfig)
     output: OutputConfig = _section(OutputConfig)
     sweep: SweepConfig = _section(SweepConfig)
 
+    @_without_recording
     def __post_init__(self):
         for name, cls in (*SECTIONS.items(), ("sweep", SweepConfig)):
             value = getattr(self, name)
@@ -1004,6 +1108,7 @@ def _plain(value):
     return [_plain(v) for v in value] if isinstance(value, tuple) else value
 
 
+@_without_recording
 def config_to_dict(cfg: Config) -> dict:
     """``{section: {key: value}}`` of plain types (lists for tuples, None for unset keys), and
     ``"sweep": {"mode": ..., "section.key": [values], ...}``."""
@@ -1090,6 +1195,7 @@ def load_config(path: str | Path | None = None, overrides: Mapping | None = None
 # ----------------------------------------------------------------------------- overrides
 
 
+@_without_recording
 def apply_overrides(cfg: Config, overrides: Mapping, source: str = "<overrides>") -> Config:
     """``cfg`` with dotted keys replaced: ``{"fit.solver": "bfgs", "neck.target": [5, 0, 0]}``.
 
@@ -1173,6 +1279,7 @@ def _toml_value(v) -> str:
     raise TypeError(f"cannot write {type(v).__name__} as TOML")
 
 
+@_without_recording
 def dump_toml(cfg: Config, comments: bool = False, width: int = 96) -> str:
     """``cfg`` as TOML text that :func:`tomllib.loads` and :func:`load_config` read back to it.
 

@@ -15,7 +15,8 @@ complete, so it appears whole or not at all)::
   config.toml        the resolved config (facejax.config.dump_toml): `facejax run` reruns it
   config.json        the same as JSON (facejax.config.config_to_dict; load_config reads it)
   environment.json   package versions, python, platform, jax backend and devices, git commit
-  metrics.json       the kind's metrics
+  metrics.json       the kind's metrics; ``config_keys_not_read`` lists keys the config set
+                     away from their default that the kind never read (they had no effect)
   timings.json       wall times, s (not reproducible, so kept out of metrics.json)
   ...                the kind's files (see each kind's docstring)
 
@@ -45,7 +46,14 @@ from pathlib import Path
 from typing import Any
 
 from facejax.commands.common import NullProgress
-from facejax.config import Config, apply_overrides, config_to_dict, dump_toml
+from facejax.config import (
+    Config,
+    apply_overrides,
+    config_to_dict,
+    dump_toml,
+    recording_reads,
+    unread_keys,
+)
 from facejax.errors import FacejaxError
 
 Kind = Callable[[Config, Path, Any], dict]
@@ -54,6 +62,8 @@ KINDS: dict[str, Kind] = {}
 # Kinds other issues register: the name, and who provides it (for the error until they do).
 PLANNED: dict[str, str] = {}  # kinds another issue will provide: name -> who (for the error)
 SWEEP_SUFFIX = ".sweep-part"
+# Keys the runner itself reads (the kinds do not).
+RUNNER_KEYS = ("experiment.command", "experiment.description", "output.dir", "output.force")
 
 
 def register_kind(name: str, fn: Kind | None = None):
@@ -176,7 +186,11 @@ def run_one(cfg: Config, folder: Path, progress=None, source: str = "config") ->
 
     kind = kind_of(cfg, source)
     t0 = time.perf_counter()
-    metrics = dict(kind(cfg, folder, progress or NullProgress()) or {})
+    with recording_reads() as reads:
+        metrics = dict(kind(cfg, folder, progress or NullProgress()) or {})
+    unread = unread_keys(cfg, reads, RUNNER_KEYS)
+    if unread:  # set, but the kind never looked at them: say so rather than ignore silently
+        metrics["config_keys_not_read"] = unread
     timings = dict(metrics.pop("timings_s", {}) or {})
     timings["total_s"] = time.perf_counter() - t0
     _write_config(folder, cfg)  # after the kind, whose own config files it replaces
@@ -414,15 +428,18 @@ class _Args:
 
 
 def _rollout(b, tl, cfg: Config, progress, kind: str):
-    from facejax.simulation import rollout_timeline
+    """The rollout of ``tl`` with ``[integrator]``: its stepper, and its equilibrium options
+    for the neutral start."""
+    from facejax.simulation import neutral_state, rollout_timeline
 
     fps, duration = cfg.video.fps, cfg.video.duration
     nframe = int(round(duration * fps))
     task = progress.add_task(f"{kind}: rollout ({cfg.integrator.kind}), {nframe} frames",
                              total=nframe)
     try:
-        return rollout_timeline(b.model, tl, fps, duration, cfg.integrator.kind,
-                                on_chunk=lambda n: progress.advance(task, n))
+        start = neutral_state(b.model, cfg.integrator.equilibrium_solver())
+        return rollout_timeline(b.model, tl, fps, duration, cfg.integrator.integrator(b.model, fps),
+                                start=start, on_chunk=lambda n: progress.advance(task, n))
     except (RuntimeError, ValueError) as err:
         from facejax.commands.common import diverged
 
@@ -498,20 +515,21 @@ def kind_simulate(cfg: Config, out: Path, progress) -> dict:
     """Roll the face out under ``experiment.expression`` or ``experiment.timeline`` for
     ``video.duration`` s at ``video.fps`` (the timeline file's own fps and duration are not
     used) with ``integrator.kind`` (the rollout's own Newton/CG settings; ``integrator.dtype``),
-    on the face, tissue and muscles (``fmax_scale``, ``tau_act``, ``tau_deact``) of the config.
-    Files (as
-    ``facejax simulate``): activations.csv, muscle_activation.csv, landmarks3d.csv,
-    summary.json; with ``output.video`` video.mp4, contact_sheet.png, face_final.obj/.glb
-    (``camera.width`` pixels square); with ``output.plots`` displacement.png."""
+    on the face, tissue and muscles of the config; the neutral start is solved with the
+    ``integrator.equilibrium_*`` options. Files (as ``facejax simulate``): activations.csv,
+    muscle_activation.csv, landmarks3d.csv, summary.json; with ``output.video`` video.mp4
+    (``camera.width`` pixels square, ``video.fourcc``, ``video.supersample``, the landmarks
+    drawn with ``video.overlay_landmarks``); with ``output.contact_sheet`` contact_sheet.png;
+    face_final.EXT for each of ``output.meshes``; with ``output.plots`` displacement.png."""
     from facejax.atomic import write_json
     from facejax.commands.simulate import clip_summary, write_clip_media, write_clip_tables
 
     tl = _timeline(cfg, "simulate")
     size = cfg.camera.width
-    if cfg.output.video and cfg.camera.height != size:
+    if (cfg.output.video or cfg.output.contact_sheet) and cfg.camera.height != size:
         raise FacejaxError(f"camera.height: expected camera.width ({size}) for the simulate "
                            f"kind (square frames), got {cfg.camera.height}")
-    if cfg.output.video and not 64 <= size <= 2048:
+    if (cfg.output.video or cfg.output.contact_sheet) and not 64 <= size <= 2048:
         raise FacejaxError(f"camera.width: expected 64-2048 pixels for the simulate kind, got "
                            f"{size}")
     timings = {}
@@ -524,12 +542,16 @@ def kind_simulate(cfg: Config, out: Path, progress) -> dict:
     timings["rollout_s"] = time.perf_counter() - t
     fps = cfg.video.fps
     t = time.perf_counter()
-    if cfg.output.video:
+    o, v = cfg.output, cfg.video
+    if o.video or o.contact_sheet or o.meshes:
         task = progress.add_task("simulate: rendering", total=len(clip.times))
         pick = _sheet_frames(tl, clip.times)
         write_clip_media(out, b.face, clip, fps, size, lambda: progress.advance(task),
                          title=tl.source, sheet_frames=pick,
-                         sheet_labels=[f"frame {i}  t = {clip.times[i]:.2f} s" for i in pick])
+                         sheet_labels=[f"frame {i}  t = {clip.times[i]:.2f} s" for i in pick],
+                         fourcc=v.fourcc, supersample=v.supersample,
+                         landmarks=v.overlay_landmarks, video=o.video, sheet=o.contact_sheet,
+                         meshes=o.meshes)
     write_clip_tables(out, b.model, b.face, clip)
     if cfg.output.plots:
         _plot_clip(out / "displacement.png", clip, b.model, f"simulate: {tl.source}",
@@ -547,8 +569,10 @@ def kind_synth(cfg: Config, out: Path, progress) -> dict:
     expression) of ``experiment``, ``camera.width`` x ``camera.height`` frames at
     ``video.fps`` for ``video.duration`` s, head motion ``video.head_motion`` of amplitude
     ``video.head_rotation_deg`` (random: translations up to ``video.head_translation_m``),
-    image noise ``video.noise_sigma``, seed ``experiment.seed``. Files: video.mp4,
-    camera.json, clip.json, face_neutral.ply, truth/, contact_sheet.png, summary.json."""
+    image noise ``video.noise_sigma``, seed ``experiment.seed``, ``video.fourcc`` and
+    ``video.supersample``, the rollout of ``[integrator]``. Files: video.mp4, camera.json,
+    clip.json, face_neutral.ply, truth/, summary.json; with ``output.contact_sheet``
+    contact_sheet.png."""
     from facejax.commands import synth as S
 
     tl = _timeline(cfg, "synth")
@@ -578,7 +602,9 @@ def kind_synth(cfg: Config, out: Path, progress) -> dict:
     task = progress.add_task("synth: rendering", total=len(clip.times))
     summary = S.write_clip_folder(out, b, clip, spec, v.fps, (w, h), poses, None,
                                   v.noise_sigma, seed, False,
-                                  tick=lambda: progress.advance(task))
+                                  tick=lambda: progress.advance(task), fourcc=v.fourcc,
+                                  supersample=v.supersample, sheet=cfg.output.contact_sheet,
+                                  integrator=cfg.integrator.kind)
     timings.update(summary.pop("timings_s", {}))
     metrics = _clip_metrics(b, clip, v.fps)
     for k in ("size", "noise", "seed", "points", "head_motion", "truth_uv_range_px"):
@@ -592,13 +618,12 @@ def kind_synth(cfg: Config, out: Path, progress) -> dict:
 def kind_track(cfg: Config, out: Path, progress) -> dict:
     """Track ``experiment.input`` (a video) as ``facejax track``: ``tracking.init`` (auto: the
     camera.json beside the video, else the Haar box; camera; facemark with
-    ``tracking.landmark_model``; file with ``tracking.landmarks_file``), template window
-    ``tracking.window_size``, ``tracking.extra_points`` skin points (without a clip.json),
-    ``camera.file`` and ``camera.fov_deg`` (nominal camera), the face of ``face``; the other
-    tracking keys (LK iterations, thresholds) are not read yet, the tracker's own defaults
-    apply. With a synthetic clip's truth/landmarks2d.csv beside the video, the metrics add the
-    pixel error. Files: features.csv, head_pose.csv, features.json, overlay.mp4,
-    confidence.png."""
+    ``tracking.landmark_model``; file with ``tracking.landmarks_file``), the tracker settings
+    of ``[tracking]`` (:meth:`facejax.config.TrackingConfig.tracker_settings`),
+    ``tracking.extra_points`` skin points (without a clip.json), ``camera.file`` and
+    ``camera.fov_deg`` (nominal camera), the face of ``face``. With a synthetic clip's
+    truth/landmarks2d.csv beside the video, the metrics add the pixel error. Files:
+    features.csv, head_pose.csv, features.json, overlay.mp4, confidence.png."""
     import argparse
 
     from facejax.commands import track as TR
@@ -627,7 +652,7 @@ def kind_track(cfg: Config, out: Path, progress) -> dict:
         level=f.level if f.mesh is None else None, mesh=f.mesh, landmarks_3d=f.landmarks,
         units=f.units, skin_points=t.extra_points, window=t.window_size)
     inputs = TR._inputs(args)
-    meta = TR.track_into(out, args, inputs, progress)
+    meta = TR.track_into(out, args, inputs, progress, settings=t.tracker_settings())
     metrics = {k: v for k, v in meta["summary"].items() if k != "track_fps"}
     metrics.update(frames=meta["frames"], points=meta["points"], init=meta["init"]["method"])
     truth = video.parent / "truth" / "landmarks2d.csv"
@@ -668,8 +693,9 @@ def kind_fit(cfg: Config, out: Path, progress) -> dict:
     """Fit as ``facejax fit``: ``experiment.input`` (a video, a ``facejax track`` folder or its
     features.csv); without an input, a clip is first synthesized from the experiment's timeline
     or expression (as the synth kind: clip/) and tracked (tracking/), so the fit's errors
-    against the hidden truth are measured. Reads ``[fit]`` (mode, method, transducer, solver,
-    max_steps, tol, the weights, pose, batch_frames, level). Files: fit/ (activations.csv,
+    against the hidden truth are measured (tracked with ``[tracking]``'s settings). Reads
+    ``[fit]`` (mode, method, transducer, solver, max_steps, sequence_steps, the tolerances and
+    weights, pose, warm_start, batch_frames, level). Files: fit/ (activations.csv,
     activations_std.csv, aus.csv, head_pose.csv, summary.json, identifiability.json, plots,
     resynthesis.mp4)."""
     import argparse
@@ -688,7 +714,8 @@ def kind_fit(cfg: Config, out: Path, progress) -> dict:
                            "clip) for the fit kind, got none")
     else:
         kind_synth(cfg, out / "clip", progress)
-        feats = _track_video(out / "clip" / "video.mp4", out / "tracking", progress)
+        feats = _track_video(out / "clip" / "video.mp4", out / "tracking", progress,
+                             cfg.tracking.tracker_settings())
         inp = out / "tracking"
     args = argparse.Namespace(input=str(inp), config=None, solver=None, method=f.method,
                               transducer=f.transducer, level=f.level, max_frames=None,

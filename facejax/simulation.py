@@ -53,16 +53,20 @@ def neutral_state(model: FaceModel, solver: EquilibriumSolver | None = None) -> 
     return equilibrium(model, Controls.zeros(model), **kwargs)
 
 
-def make_integrator(model: FaceModel, name: str, fps: float):
-    """(integrator, substeps) for frame rate ``fps``: implicit Euler at the frame step, or
-    explicit Euler at the largest stable step that divides the frame evenly."""
+def make_integrator(model: FaceModel, name: str, fps: float, substeps: int = 1,
+                    newton_steps: int = 3, tol: float = 1e-8, cg_rtol: float = 1e-2,
+                    cg_max_steps: int = 60):
+    """(integrator, substeps) for frame rate ``fps``: implicit Euler at the frame step split
+    into ``substeps``, or explicit Euler at the largest stable step that divides the frame
+    evenly (at least ``substeps`` of them). The Newton/CG options are the implicit one's."""
     frame_dt = 1.0 / fps
     if name == "implicit":
         # Inexact Newton: a 1e-2 CG tolerance and three Newton steps move the skin within 2 µm
         # of a tight solve (measured on a smile at 30 fps) in half the time of the defaults.
-        return ImplicitEuler(frame_dt, newton_steps=3, cg_rtol=1e-2, cg_max_steps=60), 1
+        return ImplicitEuler(frame_dt / substeps, newton_steps=newton_steps, tol=tol,
+                             cg_rtol=cg_rtol, cg_max_steps=cg_max_steps), substeps
     if name == "explicit":
-        sub = max(1, math.ceil(frame_dt / stable_time_step(model)))
+        sub = max(substeps, math.ceil(frame_dt / stable_time_step(model)))
         return ExplicitEuler(frame_dt / sub), sub
     raise FacejaxError(f"integrator: expected 'implicit' or 'explicit', got {name!r}")
 
@@ -74,21 +78,23 @@ def chunk_length(nframe: int, chunks: int = 15) -> int:
 
 
 def rollout_timeline(model: FaceModel, timeline: Timeline, fps: float,
-                     duration: float | None = None, integrator: str = "implicit",
+                     duration: float | None = None, integrator: str | tuple = "implicit",
                      start: FaceState | None = None,
                      on_chunk: Callable[[int], None] | None = None) -> Clip:
     """Simulate ``timeline`` at ``fps`` frames per second for ``duration`` s.
 
     Frame 0 is the start state (default :func:`neutral_state`) at t = 0; frame k is the state at
     t = k / fps after the integrator has run the frame interval with the controls sampled at its
-    end. ``on_chunk(n)`` is called after every chunk of ``n`` frames.
+    end. ``integrator``: "implicit" or "explicit" with :func:`make_integrator`'s defaults, or
+    its ``(integrator, substeps)``. ``on_chunk(n)`` is called after every chunk of ``n`` frames.
     """
     times = timeline.frame_times(fps, duration)
     nframe = len(times) - 1
     if nframe < 1:
         raise FacejaxError(f"duration {duration} s at {fps} fps gives no frame to simulate")
     values = timeline.sample(times)
-    integ, substeps = make_integrator(model, integrator, fps)
+    integ, substeps = (make_integrator(model, integrator, fps) if isinstance(integrator, str)
+                       else integrator)
     state = neutral_state(model) if start is None else start
     dtype = model.rest.dtype
     skin = [np.asarray(skin_positions(model, state.x), np.float64)]

@@ -36,11 +36,14 @@ def write(tmp_path, name: str, text: str) -> Path:
 
 def test_defaults_match_the_code():
     from facejax.commands import face as face_cmd
+    from facejax.fit.frame import FitSettings
     from facejax.integrate import INTEGRATORS, EquilibriumSolver, ImplicitEuler
     from facejax.mesh import DEFAULT_LEVEL
-    from facejax.muscles import hill
+    from facejax.simulation import make_integrator
     from facejax.tissue.lattice import TissueParams
+    from facejax.transducer.compare import CONDITIONS, CompareSettings
     from facejax.vision import camera as cam
+    from facejax.vision.track import DEFAULT_SKIN_POINTS, TrackerSettings
 
     cfg = C.Config()
     assert cfg.tissue.params() == TissueParams()
@@ -49,16 +52,17 @@ def test_defaults_match_the_code():
     assert cfg.face.spec() == {"level": DEFAULT_LEVEL}
     kinds = typing.get_args(typing.get_type_hints(C.IntegratorConfig)["kind"])
     assert set(kinds) == set(INTEGRATORS)
-    assert set(typing.get_args(typing.get_type_hints(C.MusclesConfig)["curves"])) == set(
-        hill.CURVES)
-    integ = cfg.integrator.integrator(cfg.video.fps)
-    ref = ImplicitEuler(1.0 / 30.0)
-    assert type(integ) is ImplicitEuler and integ.dt == pytest.approx(ref.dt)
-    for k in ("newton_steps", "tol", "cg_rtol", "cg_max_steps"):
-        assert getattr(integ, k) == getattr(ref, k), k
+    integ = cfg.integrator.integrator(None, cfg.video.fps)  # implicit: no model needed
+    assert integ == make_integrator(None, "implicit", cfg.video.fps)
+    assert type(integ[0]) is ImplicitEuler and integ[1] == 1
+    split = dataclasses.replace(cfg.integrator, substeps=4).integrator(None, 30.0)
+    assert split[0].dt == pytest.approx(1 / 120) and split[1] == 4
     assert cfg.integrator.equilibrium_solver() == EquilibriumSolver()
-    explicit = dataclasses.replace(cfg.integrator, kind="explicit", substeps=1000)
-    assert explicit.integrator(30.0).dt == pytest.approx(1 / 30000)
+    assert cfg.tracking.tracker_settings() == TrackerSettings()
+    assert cfg.tracking.extra_points == DEFAULT_SKIN_POINTS
+    assert C.COMPARE_CONDITIONS == CONDITIONS and cfg.compare.settings() == CompareSettings()
+    assert FitSettings.from_config(cfg.fit) == FitSettings()
+    assert all(hasattr(cfg.fit, f.name) for f in dataclasses.fields(FitSettings))
     # The camera section's defaults are frontal_camera's.
     a, b = cfg.camera.camera(), cam.frontal_camera(cfg.camera.width, cfg.camera.height)
     for k in ("fx", "fy", "cx", "cy", "R", "t"):

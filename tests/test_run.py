@@ -54,7 +54,12 @@ def test_single_run_writes_the_results_folder(tmp_path, fake_kind, capsys):
     assert resolved == C.load_config(out / "config.json")
     assert resolved.face.level == 0 and resolved.video.fps == 15.0
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics == {"score": 15.0, "nested": {"a": 0}, "list": [1, 2]}
+    # The fake kind reads video.fps and face.level only: the expression it was given is
+    # reported as set but never read (it had no effect), in metrics.json and on stderr.
+    assert metrics == {"score": 15.0, "nested": {"a": 0}, "list": [1, 2],
+                       "config_keys_not_read": ["experiment.expression"]}
+    err = " ".join(capsys.readouterr().err.split())
+    assert "warning:" in err and "experiment.expression set but not read by the simulate" in err
     timings = json.loads((out / "timings.json").read_text())
     assert set(timings) == {"work_s", "total_s"}
     env = json.loads((out / "environment.json").read_text())
@@ -245,28 +250,44 @@ def test_input_errors_name_the_key(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_face_kinds_end_to_end(tmp_path):
-    """simulate, synth and track through facejax run on the level-0 face (slow: ~2 min)."""
+    """simulate, synth and track through facejax run on the level-0 face (slow: ~2 min), with
+    the integrator, video, output and tracking keys each kind reads."""
     sim = write(tmp_path, "sim.toml", '[experiment]\ncommand = "simulate"\n'
                                       'expression = "happiness"\n[face]\nlevel = 0\n'
-                                      '[video]\nfps = 30\nduration = 0.1\n[camera]\nwidth = 96\n'
-                                      'height = 96\n')
+                                      '[integrator]\nnewton_steps = 2\ncg_rtol = 0.02\n'
+                                      'equilibrium_newton_steps = 12\n'
+                                      '[video]\nfps = 30\nduration = 0.1\nsupersample = 1\n'
+                                      'overlay_landmarks = true\n[camera]\nwidth = 96\n'
+                                      'height = 96\n[output]\ncontact_sheet = false\n'
+                                      'meshes = ["ply"]\n')
     assert main(["run", str(sim), "--out", str(tmp_path / "sim")]) == 0
     m = json.loads((tmp_path / "sim" / "metrics.json").read_text())
     assert m["frames"] == 4 and m["displacement_mm"]["max"] > 0.01
-    for f in ("video.mp4", "contact_sheet.png", "displacement.png", "activations.csv"):
+    assert "config_keys_not_read" not in m, m["config_keys_not_read"]
+    for f in ("video.mp4", "displacement.png", "activations.csv", "face_final.ply"):
         assert (tmp_path / "sim" / f).stat().st_size > 0, f
+    assert not (tmp_path / "sim" / "contact_sheet.png").exists()
+    assert not (tmp_path / "sim" / "face_final.obj").exists()
     syn = write(tmp_path, "syn.toml", '[experiment]\ncommand = "synth"\nexpression = "surprise"\n'
                                       '[face]\nlevel = 0\n[video]\nduration = 0.1\n'
                                       'head_motion = "nod"\nhead_rotation_deg = 3\n'
+                                      'overlay_landmarks = true\n'
                                       '[camera]\nwidth = 160\nheight = 160\n')
     assert main(["run", str(syn), "--out", str(tmp_path / "clip")]) == 0
     assert (tmp_path / "clip" / "truth" / "landmarks2d.csv").exists()
+    # A synthetic clip is the tracker's input: it never draws landmarks, and says so.
+    m = json.loads((tmp_path / "clip" / "metrics.json").read_text())
+    assert m["config_keys_not_read"] == ["video.overlay_landmarks"]
     trk = write(tmp_path, "trk.toml", f'[experiment]\ncommand = "track"\n'
                                       f'input = "{tmp_path / "clip" / "video.mp4"}"\n'
-                                      '[face]\nlevel = 0\n')
+                                      '[face]\nlevel = 0\n[tracking]\nreinit = false\n'
+                                      'min_confidence = 0.3\nmax_iterations = 20\n')
     assert main(["run", str(trk), "--out", str(tmp_path / "trk")]) == 0
     m = json.loads((tmp_path / "trk" / "metrics.json").read_text())
     assert m["frames"] == 4 and m["error_px"]["mean"] < 2.0, m
+    assert "config_keys_not_read" not in m
+    used = json.loads((tmp_path / "trk" / "features.json").read_text())["tracker"]
+    assert (used["reinit"], used["lost_confidence"], used["lk_iterations"]) == (False, 0.3, 20)
 
 
 KILL_SCRIPT = """

@@ -98,6 +98,10 @@ def test_tiny_dataset_regenerates_identically(obs, tmp_path):
     assert np.allclose(a.uv, a.uv_clean, atol=5.0) and not np.array_equal(a.uv, a.uv_clean)
     c = generate_dataset(obs, _gen(seed=1))
     assert not np.array_equal(a.u, c.u)
+    # The same equilibria vmapped in pairs (as on an accelerator): the same samples.
+    v = generate_dataset(obs, _gen(vmap_width=2))
+    assert np.array_equal(v.u, a.u) and np.array_equal(v.pose, a.pose)
+    np.testing.assert_allclose(v.uv_clean, a.uv_clean, atol=1e-3)
     save_dataset(tmp_path / "d.npz", a)
     d = load_dataset(tmp_path / "d.npz")
     assert _same(a, d) and d.meta["counts"]["samples"] == 18

@@ -479,8 +479,9 @@ def _transducer_fit(obs, u0, pose0, uv, conf):
                     seconds=np.full(n, (time.perf_counter() - t) / n))
 
 
-def _track_video(video: Path, folder: Path, prog):
-    """Track a video with ``facejax track``'s defaults into ``folder``; its Features."""
+def _track_video(video: Path, folder: Path, prog, settings=None):
+    """Track a video with ``facejax track``'s defaults (or tracker ``settings``) into
+    ``folder``; its Features."""
     from facejax.commands import track as track_cmd
     from facejax.fit.io import read_features
 
@@ -489,7 +490,7 @@ def _track_video(video: Path, folder: Path, prog):
     track_cmd.register(sub)
     targs = parser.parse_args(["track", str(video), "--out", str(folder)])
     folder.mkdir(parents=True)
-    track_cmd.track_into(folder, targs, prog=prog)
+    track_cmd.track_into(folder, targs, prog=prog, settings=settings)
     return read_features(folder)
 
 

@@ -53,8 +53,22 @@ def cmd_run(args) -> int:
     with progress(console) as prog:
         result = X.run(cfg, out, force=args.force or cfg.output.force, progress=prog,
                        source=source)
+    rows = result["summary"] if cfg.sweep.axes else [result]
+    unread = sorted({k for r in rows for k in _unread(r)})
+    if unread:
+        console.print(f"warning: {source}: {', '.join(unread)} set but not read by the "
+                      f"{cfg.experiment.command} kind (no effect; see metrics.json)",
+                      style="yellow", markup=False, highlight=False)
     if cfg.sweep.axes:
         console.print(f"{result['points']} points ({result['skipped']} finished before); "
                       f"summary: {out / 'summary.csv'}")
     print(f"results: {out}")
     return 0
+
+
+def _unread(metrics: dict) -> list[str]:
+    """``config_keys_not_read`` of a run's metrics (a sweep row holds it as JSON text)."""
+    import json
+
+    keys = metrics.get("config_keys_not_read") or []
+    return json.loads(keys) if isinstance(keys, str) else keys

@@ -203,36 +203,45 @@ def write_clip_tables(folder: Path, model, face, clip) -> None:
 
 
 def write_clip_media(folder: Path, face, clip, fps: float, size: int, tick, title: str = "",
-                     sheet_frames=None, sheet_labels=None) -> None:
-    """video.mp4, contact_sheet.png and the final mesh (GLB, OBJ) of a clip."""
+                     sheet_frames=None, sheet_labels=None, fourcc: str = "mp4v",
+                     supersample: int = 2, landmarks: bool = False, video: bool = True,
+                     sheet: bool = True, meshes=("obj", "glb")) -> None:
+    """video.mp4 (with ``video``: codec ``fourcc``, rendered at ``supersample`` times the size
+    per axis; ``landmarks`` draws the iBUG-68 points), contact_sheet.png (with ``sheet``) and
+    the final mesh in each of the formats ``meshes`` (face_final.obj/.glb/.ply) of a clip."""
     import cv2
     import numpy as np
 
     from facejax.controls import CONTROL_NAMES
     from facejax.mesh import save_mesh
-    from facejax.render import contact_sheet
+    from facejax.render import contact_sheet, overlay_points
     from facejax.scene import FaceRenderer
     from facejax.vision.video import write_video
 
     gi = CONTROL_NAMES.index("gaze_yaw")
-    renderer = FaceRenderer(face, size, size)
+    renderer = FaceRenderer(face, size, size, supersample=supersample)
     frames = []
-    for k, skin in enumerate(clip.skin):
+    for k, skin in enumerate(clip.skin if video or sheet else ()):
         img = np.ascontiguousarray(renderer.render(skin, gaze=clip.controls[k, gi:gi + 2]))
+        if landmarks:
+            img = overlay_points(img, renderer.project(skin[face.ibug68]), (20, 160, 40))
         cv2.putText(img, f"t = {clip.times[k]:.2f} s", (10, size - 12),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.5, (40, 40, 40), 1, cv2.LINE_AA)
         frames.append(img)
         tick()
-    write_video(folder / "video.mp4", frames, fps=fps)
+    if video:
+        write_video(folder / "video.mp4", frames, fps=fps, fourcc=fourcc)
     n = len(frames)
-    pick = (np.asarray(sheet_frames) if sheet_frames is not None
-            else np.unique(np.linspace(0, n - 1, min(8, n)).round().astype(int)))
-    labels = sheet_labels or [f"frame {i}  t = {clip.times[i]:.2f} s" for i in pick]
-    write_png(folder / "contact_sheet.png",
-              contact_sheet([frames[i] for i in pick], ncols=4, labels=labels))
+    if sheet:
+        pick = (np.asarray(sheet_frames) if sheet_frames is not None
+                else np.unique(np.linspace(0, n - 1, min(8, n)).round().astype(int)))
+        labels = sheet_labels or [f"frame {i}  t = {clip.times[i]:.2f} s" for i in pick]
+        write_png(folder / "contact_sheet.png",
+                  contact_sheet([frames[i] for i in pick], ncols=4, labels=labels))
     final = clip.skin[-1]
-    save_mesh(final, face.faces, folder / "face_final.obj", uv=face.uv, texture=face.texture)
-    save_mesh(final, face.faces, folder / "face_final.glb", uv=face.uv, texture=face.texture)
+    for ext in meshes:
+        save_mesh(final, face.faces, folder / f"face_final.{ext}", uv=face.uv,
+                  texture=face.texture)
 
 
 def clip_summary(b, clip, fps: float, integrator: str, timings: dict) -> dict:

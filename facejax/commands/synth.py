@@ -251,9 +251,13 @@ def write_truth(folder: Path, model, face, clip, landmark_vertices, uv, poses) -
 
 def write_clip_folder(folder: Path, built, clip, spec: dict, fps: float, size, poses,
                       light=None, noise: float = 0.0, seed: int = 0, lossless: bool = False,
-                      tick=None, extra_config: dict | None = None) -> dict:
-    """Render ``clip`` (a :class:`facejax.simulation.Clip` of ``built``'s model) into ``folder``
-    (created) as ``facejax synth`` does; returns the summary (also written)."""
+                      tick=None, extra_config: dict | None = None, fourcc: str = "mp4v",
+                      supersample: int = 2, sheet: bool = True,
+                      integrator: str = "implicit") -> dict:
+    """Render ``clip`` (a :class:`facejax.simulation.Clip` of ``built``'s model, rolled out with
+    ``integrator``) into ``folder`` (created) as ``facejax synth`` does: video.mp4 in codec
+    ``fourcc`` rendered at ``supersample`` times the size per axis, contact_sheet.png with
+    ``sheet``; returns the summary (also written)."""
     from facejax.atomic import write_json
     from facejax.commands.common import versions, write_png
     from facejax.commands.simulate import clip_summary
@@ -268,21 +272,22 @@ def write_clip_folder(folder: Path, built, clip, spec: dict, fps: float, size, p
     face = built.face
     timings = {}
     folder.mkdir(parents=True, exist_ok=True)
-    renderer = FaceRenderer(face, w, h, light=light)
+    renderer = FaceRenderer(face, w, h, light=light, supersample=supersample)
     camera = renderer.camera
     t = time.perf_counter()
     frames = render_frames(renderer, clip.controls, clip.skin, poses, noise, seed, tick)
     timings["render_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    write_video(folder / "video.mp4", frames, fps=fps)
+    write_video(folder / "video.mp4", frames, fps=fps, fourcc=fourcc)
     if lossless:
         write_video(folder / "video.mkv", frames, fps=fps, fourcc="FFV1")
     timings["encode_s"] = time.perf_counter() - t
     n = len(frames)
-    pick = np.unique(np.linspace(0, n - 1, min(8, n)).round().astype(int))
-    write_png(folder / "contact_sheet.png", contact_sheet(
-        [frames[i] for i in pick], ncols=4,
-        labels=[f"frame {i}  t = {clip.times[i]:.2f} s" for i in pick]))
+    if sheet:
+        pick = np.unique(np.linspace(0, n - 1, min(8, n)).round().astype(int))
+        write_png(folder / "contact_sheet.png", contact_sheet(
+            [frames[i] for i in pick], ncols=4,
+            labels=[f"frame {i}  t = {clip.times[i]:.2f} s" for i in pick]))
     lv = T.default_landmark_vertices(face)
     uv = truth_2d(camera, clip.skin, lv, poses)
     write_truth(folder / "truth", built.model, face, clip, lv, uv, poses)
@@ -295,7 +300,7 @@ def write_clip_folder(folder: Path, built, clip, spec: dict, fps: float, size, p
     io.write_clip_json(folder / "clip.json", io.clip_metadata(
         lv, w, h, fps, n, spec, head_pose0=poses[0], noise=float(noise),
         lossless_video="video.mkv" if lossless else None))
-    summary = clip_summary(built, clip, fps, "implicit", dict(timings))
+    summary = clip_summary(built, clip, fps, integrator, dict(timings))
     rot = np.degrees(np.linalg.norm(poses[:, :3], axis=1))
     R = np.asarray(rodrigues(poses[:, :3]))
     ypr = np.degrees(np.stack([np.arcsin(np.clip(R[:, 0, 2], -1, 1)),

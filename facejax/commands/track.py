@@ -231,11 +231,12 @@ def cmd_track(args) -> int:
     return 0
 
 
-def track_into(folder: Path, args, inputs=None, prog=None) -> dict:
+def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dict:
     """Track ``args.video`` (the options of ``facejax track`` as a namespace) and write the
     results files into ``folder`` (which must exist); returns the ``features.json`` dict.
-    ``inputs``: :func:`_inputs` of ``args`` (computed when None); ``prog``: a rich
-    ``Progress`` for the stages (none when None)."""
+    ``settings``: the :class:`~facejax.vision.track.TrackerSettings` (default: the tracker's,
+    with ``args.window``); ``inputs``: :func:`_inputs` of ``args`` (computed when None);
+    ``prog``: a rich ``Progress`` for the stages (none when None)."""
     from facejax.commands.face import load_spec
     from facejax.vision import track as T
     from facejax.vision import tracks_io as io
@@ -248,7 +249,7 @@ def track_into(folder: Path, args, inputs=None, prog=None) -> dict:
     video, clip, clip_path, camera, cam_source, spec, mode = inputs or _inputs(args)
     tmp = Path(folder)
     timings: dict[str, float] = {}
-    settings = T.TrackerSettings(window=args.window)
+    settings = T.TrackerSettings(window=args.window) if settings is None else settings
 
     task = prog.add_task("loading the face model", total=None)
     t = time.perf_counter()

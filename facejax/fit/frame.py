@@ -86,6 +86,7 @@ class FitSettings:
     symmetry_weight: float = 0.0
     temporal_weight: float = 1e-2
     pose: str = "joint"  # joint | given
+    warm_start: bool = True  # each frame starts from the previous answer (else from neutral)
     batch_frames: int = 1
 
     def __post_init__(self):
@@ -402,7 +403,8 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
         point); pose0: (nframe, 6) head poses (the tracker's PnP: the start with
         ``pose = "joint"``, the pose used with ``"given"``).
       u0: (nframe, NFIT) initial controls (e.g. a transducer's prediction); default: the
-        previous frame's solution (0 for the first frame).
+        previous frame's solution (0 for the first frame, and for every frame without
+        ``settings.warm_start``, which also starts the joint pose from ``pose0``).
       on_frame(n): called after every n frames solved.
       mesh: the devices a batch (``batch_frames`` > 1) is sharded over (a mesh with a
         ``"batch"`` axis, :func:`facejax.parallel.batch_mesh`; default every device).
@@ -421,16 +423,19 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
     compile_s = 0.0
     # Box Gauss–Newton assembles its own Newton matrix at every step; the other solvers get
     # the tangent stiffness at each frame's warm start.
-    refresh = settings.solver != "box_gauss_newton"
+    refresh = settings.solver != "box_gauss_newton" and settings.warm_start
     if refresh and nframe > B:  # compile the per-frame refresh outside the timed frames
         t = time.perf_counter()
         jax.block_until_ready(linearized_at(obs, jnp.zeros(NFIT, dtype),
                                             jnp.zeros(obs.basis.rank, dtype)))
         compile_s = time.perf_counter() - t
+    warm = settings.warm_start
     for k0 in range(0, nframe, B):
         ks = np.arange(k0, min(nframe, k0 + B))
-        start_u = np.stack([u_prev if u0 is None else u0[k] for k in ks])
-        start_pose = np.stack([pose_prev if settings.pose == "joint" else pose0[k] for k in ks])
+        cold = np.zeros(NFIT)
+        start_u = np.stack([u0[k] if u0 is not None else u_prev if warm else cold for k in ks])
+        start_pose = np.stack([pose_prev if settings.pose == "joint" and warm else pose0[k]
+                               for k in ks])
         if settings.pose == "joint" and k0 == 0:
             start_pose = np.asarray(pose0[ks], np.float64)
         d = FrameData(target=jnp.asarray(uv[ks], dtype),
@@ -470,8 +475,10 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
         out["ok"].append(np.asarray(r.converged, bool) & np.isfinite(res))
         out["steps"].append(np.asarray(r.steps, np.int64))
         out["sec"].append(np.full(len(ks), dt / len(ks)))
-        u_prev, pose_prev, q_prev = out["u"][-1][-1], out["pose"][-1][-1], out["q"][-1][-1]
-        if r.hinv is not None:
+        u_prev, pose_prev = out["u"][-1][-1], out["pose"][-1][-1]
+        if warm:
+            q_prev = out["q"][-1][-1]
+        if r.hinv is not None and warm:
             lin_prev = (np.asarray(r.hinv[-1]), np.asarray(r.dq_du[-1]), True)
         if on_frame is not None:
             on_frame(len(ks))

@@ -245,15 +245,17 @@ def trained_transducer(cfg, obs, out: Path, progress):
         "training_timings_s": m["timings_s"]}
 
 
-def compare_into(out: Path, cfg, progress=None, settings: CompareSettings = CompareSettings()
+def compare_into(out: Path, cfg, progress=None, settings: CompareSettings | None = None
                  ) -> dict:
     """Run the comparison of the module docstring into the existing folder ``out``: the
     transducer (trained unless ``fit.transducer``), comparison.csv, comparison.md,
-    comparison.png, summary.json. Returns the metrics."""
+    comparison.png, summary.json. ``settings`` default: ``cfg.compare``'s. Returns the
+    metrics."""
     from facejax.atomic import write_json, write_text
     from facejax.fit.frame import FitSettings
     from facejax.transducer.pipeline import build_observer
 
+    settings = cfg.compare.settings() if settings is None else settings
     t_all = time.perf_counter()
     timings = {}
     _, obs = build_observer(cfg, progress, description="compare")

@@ -53,6 +53,7 @@ class GeneratorConfig:
     expressions (or au_heldout, the unseen AU pairs); pose_range_deg: rotation range;
     translation_m: (3,) translation range, m; feature_noise_px: Gaussian noise per coordinate,
     px; seed; chunk_size: equilibria per chunk file; batch_size: equilibria per jitted call;
+    vmap_width: equilibria of a call solved together by ``vmap`` (0: :func:`auto_vmap_width`);
     iterations, tol (m): the BFGS equilibrium's budget.
     """
 
@@ -65,6 +66,7 @@ class GeneratorConfig:
     seed: int = 0
     chunk_size: int = 32
     batch_size: int = 2
+    vmap_width: int = 0
     iterations: int = 30
     tol: float = 1e-6
 
@@ -78,6 +80,9 @@ class GeneratorConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise FacejaxError(f"generator.{name}: expected a positive integer, got {v!r}")
+        if not (isinstance(self.vmap_width, int) and self.vmap_width >= 0):
+            raise FacejaxError(f"transducer.vmap_width: expected an integer >= 0, got "
+                               f"{self.vmap_width!r}")
         if not (self.feature_noise_px >= 0 and math.isfinite(self.feature_noise_px)):
             raise FacejaxError(f"transducer.feature_noise_px: expected a finite number >= 0, "
                                f"got {self.feature_noise_px!r}")
@@ -88,7 +93,8 @@ class GeneratorConfig:
         """From a :class:`facejax.config.TransducerConfig` section (``changes`` override)."""
         g = GeneratorConfig(samples=t.samples, sampler=t.sampler,
                             pose_range_deg=t.pose_range_deg,
-                            feature_noise_px=t.feature_noise_px, seed=t.seed)
+                            feature_noise_px=t.feature_noise_px, seed=t.seed,
+                            vmap_width=t.vmap_width)
         return dataclasses.replace(g, **changes)
 
     def as_dict(self) -> dict:
@@ -165,22 +171,40 @@ def sample_chunk(gen: GeneratorConfig, i: int, npoint: int):
     return u, pose, gen.feature_noise_px * noise, group
 
 
+# Equilibria vmapped together on an accelerator, where the lanes run in parallel.
+ACCELERATOR_VMAP_WIDTH = 64
+
+
+def auto_vmap_width() -> int:
+    """1 on CPU, :data:`ACCELERATOR_VMAP_WIDTH` on a GPU or TPU.
+
+    A vmapped batch of BFGS loops runs until its slowest lane stops, and on 2 CPU cores the
+    lanes gain little from being batched: the default training (configs/transducer.toml) was
+    still generating after 10.5 minutes vmapped in pairs, against ~5-7 minutes one after the
+    other (``lax.map``). On an accelerator the lanes are what fills the device."""
+    import jax
+
+    return 1 if jax.default_backend() == "cpu" else ACCELERATOR_VMAP_WIDTH
+
+
 def _solve_chunk(obs, kinv, gen: GeneratorConfig, u: np.ndarray, tick):
-    """(points (m, n, 3), update sizes (m,)) of the chunk's equilibria, in padded batches."""
+    """(points (m, n, 3), update sizes (m,)) of the chunk's equilibria, in padded batches of
+    ``batch_size`` (at least the vmap width) equilibria."""
     import jax.numpy as jnp
 
     from facejax.transducer.solve import BFGSSolver, points_batch
 
     dtype = np.asarray(obs.basis.origin).dtype
     solver = BFGSSolver(iterations=gen.iterations, tol=gen.tol)
-    B = gen.batch_size
+    width = gen.vmap_width or auto_vmap_width()
+    B = max(gen.batch_size, width)
     pts, size = [], []
     for k in range(0, len(u), B):
         ub = u[k:k + B]
         m = len(ub)
         if m < B:  # pad to the one compiled batch shape
             ub = np.concatenate([ub, np.repeat(ub[-1:], B - m, 0)])
-        p, s, _ = points_batch(obs, kinv, jnp.asarray(ub, dtype), solver)
+        p, s, _ = points_batch(obs, kinv, jnp.asarray(ub, dtype), solver, width)
         pts.append(np.asarray(p)[:m])
         size.append(np.asarray(s)[:m])
         if tick is not None:

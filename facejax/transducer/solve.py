@@ -77,14 +77,14 @@ def observe_bfgs(obs: Observer, kinv: jax.Array, u: jax.Array, pose: jax.Array,
 
 @eqx.filter_jit
 def points_batch(obs: Observer, kinv: jax.Array, u: jax.Array,
-                 solver: BFGSSolver = DEFAULT_SOLVER):
+                 solver: BFGSSolver = DEFAULT_SOLVER, vmap_width: int = 1):
     """``(points (B, n, 3) m, update sizes (B,), iterations (B,))``: the face-frame feature
     points at the equilibria of controls ``u`` (B, NFIT), each solved from the neutral face —
     the generator's one jitted solve (the head pose only enters the projection).
 
-    The samples are solved one after the other (``lax.map``), not vmapped: XLA:CPU (jax 0.10.2)
-    hung, spinning, on a vmap of two of these BFGS loops (chunk 36 of configs/transducer.toml,
-    reproducible beyond ~20 iterations), while each alone finishes in a second."""
+    ``vmap_width`` (static) samples at a time are solved together by ``vmap``, the groups one
+    after the other (``lax.map(..., batch_size=vmap_width)``); 1 solves them one by one, which
+    is fastest on a 2-core CPU (:func:`facejax.transducer.data.auto_vmap_width`)."""
     dtype = obs.basis.origin.dtype
     q0 = jnp.zeros(obs.basis.rank, dtype)
 
@@ -93,7 +93,7 @@ def points_batch(obs: Observer, kinv: jax.Array, u: jax.Array,
         q, _, size, k = _bfgs(obs, a, q0, kinv, solver)
         return points_3d(obs, a, q), size, k
 
-    return jax.lax.map(one, u)
+    return jax.lax.map(one, u, batch_size=vmap_width if vmap_width > 1 else None)
 
 
 @eqx.filter_jit

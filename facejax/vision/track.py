@@ -84,6 +84,8 @@ class TrackerSettings:
       sigma: Gaussian weight of the template window, pixels (None: window / 4).
       smooth: Gaussian pre-smoothing of every frame for refinement, pixels (0: none).
       flow_window, pyramid_levels: frame-to-frame pyramidal LK window (pixels) and levels.
+      lk_iterations, lk_epsilon: the pyramidal LK's stopping rule per level (iterations, and
+        the update size in pixels).
       fb_max: forward–backward error above which a frame-to-frame prediction fails, pixels.
       fb_scale: forward–backward error that halves the confidence factor, pixels.
       iterations, translation_iterations: Gauss–Newton iterations of the refinement, the first
@@ -94,6 +96,8 @@ class TrackerSettings:
       max_shift: largest accepted refinement move away from the prediction, pixels.
       ncc_low, ncc_high: match NCC mapped to confidence 0 and 1.
       lost_confidence: a point below this counts as lost (and is re-initialised).
+      reinit: re-acquire lost points (template match at their prediction); without it a lost
+        point keeps confidence 0 (its prediction is still carried) for the rest of the clip.
       min_tracked: fewer points above ``lost_confidence`` than this is "every track lost".
       neighbours: neighbours used to predict a lost point.
       noise_level: image noise assumed for the texture factor and the fusion, gray levels.
@@ -113,6 +117,8 @@ class TrackerSettings:
     smooth: float = 0.8
     flow_window: int = 21
     pyramid_levels: int = 3
+    lk_iterations: int = 30
+    lk_epsilon: float = 0.01
     fb_max: float = 2.0
     fb_scale: float = 0.5
     iterations: int = 6
@@ -124,6 +130,7 @@ class TrackerSettings:
     ncc_low: float = 0.5
     ncc_high: float = 0.85
     lost_confidence: float = 0.2
+    reinit: bool = True
     min_tracked: int = 4
     neighbours: int = 6
     noise_level: float = 2.0
@@ -140,6 +147,9 @@ class TrackerSettings:
             if value is not None and (value < 5 or value % 2 == 0 or hi is not None and value > hi):
                 limit = " and <= window" if hi is not None else ""
                 raise FacejaxError(f"tracker {name} must be odd and >= 5{limit}, got {value}")
+        if self.lk_iterations < 1 or not self.lk_epsilon > 0:
+            raise FacejaxError(f"need lk_iterations >= 1 and lk_epsilon > 0, got "
+                               f"{self.lk_iterations} and {self.lk_epsilon}")
         if not 0 <= self.pyramid_levels <= 6:
             raise FacejaxError(f"pyramid_levels must be 0-6, got {self.pyramid_levels}")
         if not 0 < self.ncc_low < self.ncc_high <= 1:
@@ -1063,6 +1073,7 @@ class Tracker:
         if self.geo is not None:
             self._solve_pose(self.uv, self.conf)
         self.stats = {"refined": 0, "predicted": 0, "lost": 0, "reinitialised": 0}
+        self.lost = np.zeros(n, bool)  # lost once (kept at confidence 0 without reinit)
 
     # -- pieces
 
@@ -1073,7 +1084,7 @@ class Tracker:
 
     def _flow(self, pyr_a, pyr_b, pts, guess=None):
         s = self.s
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, s.lk_iterations, s.lk_epsilon)
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW if guess is not None else 0
         p = np.ascontiguousarray(pts, dtype=F32).reshape(-1, 1, 2)
         nxt = None if guess is None else np.ascontiguousarray(guess, dtype=F32).reshape(-1, 1, 2)
@@ -1212,6 +1223,10 @@ class Tracker:
                 keep = hidden & np.isfinite(model).all(1)
                 uv[keep] = model[keep]
             conf = conf * vis
+        if not s.reinit:
+            conf = np.where(self.lost, 0.0, conf)
+            accept &= ~self.lost
+            self.lost |= (conf < s.lost_confidence) & self.has_template
         self.stats["refined"] += int(accept.sum())
         self.stats["predicted"] += int((~accept & good).sum())
         self.stats["lost"] += int((conf < s.lost_confidence).sum())
