@@ -127,6 +127,25 @@ def test_box_levenberg_marquardt_matches_bounded_least_squares():
                           None, method="newton")
 
 
+def test_secant_jacobians_reach_the_exact_levenberg_marquardt_solution():
+    """Broyden-updated Jacobians after the first exact one: same bounded minimiser of a
+    nonlinear least-squares problem (3 residuals, 6 unknowns, one bound active)."""
+    rng = np.random.default_rng(1)
+    a = jnp.asarray(rng.normal(size=(3, 6)))
+    x_true = jnp.asarray([0.3, 0.8, 0.1, 0.5, 0.9, 0.2])
+    b = a @ jnp.tanh(2.0 * x_true) + jnp.asarray([0.0, 0.0, 0.3])
+
+    def solve(exact):
+        return jax.jit(lambda x0: I.box_levenberg_marquardt(
+            lambda x: a @ jnp.tanh(2.0 * x) - b, x0, jnp.zeros(6), jnp.ones(6), effort=1e-3,
+            maxiter=60, rtol=1e-15, exact_jacobians=exact))(jnp.full(6, 0.5))
+
+    exact, secant = solve(None), solve(1)
+    assert bool(exact.converged) and bool(secant.converged)
+    np.testing.assert_allclose(secant.x, exact.x, atol=1e-5)
+    assert float(secant.cost) == pytest.approx(float(exact.cost), rel=1e-6)
+
+
 def test_pose_residual_has_no_false_minimum_at_half_turn():
     # ‖sin θ n‖ falls back towards 0 past 90° (a false minimum at π); ‖2 sin(θ/2) n‖ keeps rising
     theta = np.linspace(0.05, 0.98 * np.pi, 40)

@@ -30,8 +30,9 @@ reported beside.
   ``u0 = 0.1``, both minimising ``‖ρ‖²/σ² + ε Σu²`` (ρ = 2 sin(θ/2) n, the quaternion residual
   of :func:`facejax.neck.inverse.pose_residual`, σ = 1 mrad, ε = 1e-4) over ``u ∈ [0, 1]⁷²``:
   (a) facejax, :func:`facejax.neck.inverse.reach_pose` — box-constrained Levenberg–Marquardt
-  on exact Jacobians through the jitted 500-step rollout (3 residuals: one forward pass and a
-  batch of three reverse passes per iteration), in float64 like the C MuJoCo it is compared
+  on Jacobians through the jitted 500-step rollout (3 residuals: one forward pass and a batch
+  of three reverse passes for each of the first two evaluations and after a rejected step, a
+  forward pass and a Broyden update otherwise), in float64 like the C MuJoCo it is compared
   with, stopping below 1e-8 rad (``inverse_s`` after compilation, ``inverse_compile_s``
   beside), and the same in float32 stopping below 1e-6 rad (``inverse_f32_*``); (b)
   ``scipy.optimize.minimize(method="L-BFGS-B")`` with 2-point finite-difference gradients

@@ -432,6 +432,16 @@ def rollout(model: NeckModel, state0: NeckState, excitations, tau_ext=None):
     return lax.scan(body_ext, state0, (excitations, tau_ext))
 
 
+def final_state(model: NeckModel, state0: NeckState, excitation, steps: int) -> NeckState:
+    """The state after ``steps`` (static) steps of the constant ``excitation`` (nmuscle,):
+    :func:`rollout` without the trajectory, whose per-step stores cost ~15 % of a gradient
+    through 500 steps (measured). Not jitted."""
+    def body(s, _):
+        return step(model, s, excitation), None
+
+    return lax.scan(body, state0, None, length=steps)[0]
+
+
 @eqx.filter_jit
 def simulate(model: NeckModel, state0: NeckState, excitations, tau_ext=None):
     """Jitted :func:`rollout`: ``excitations`` (T, nmuscle) → ``(final_state, trajectory)``."""
