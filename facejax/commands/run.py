@@ -3,10 +3,11 @@
   facejax run CONFIG [--out DIR] [--set KEY=VALUE ...] [--force]
 
 CONFIG is a facejax config (TOML, YAML or JSON; :mod:`facejax.config`); ``experiment.command``
-picks the kind (simulate, synth, track, fit, train, compare, neck_simulate, neck_fit). ``--set`` overrides keys (``--set video.fps=15``, repeatable). ``--out``
-defaults to ``output.dir``, else ``results/<CONFIG name>``. A ``[sweep]`` table runs one
-sub-folder per point and writes ``summary.csv``; a killed sweep started again resumes. The
-folder layout: :mod:`facejax.experiments`.
+picks the kind (simulate, synth, track, fit, train, compare, neck_simulate, neck_fit). ``--set``
+overrides keys (``--set video.fps=15``, repeatable). ``--out`` defaults to ``output.dir``, else
+``results/<CONFIG name>``. A ``[sweep]`` table runs one sub-folder per point and writes
+``summary.csv``; a killed sweep started again resumes. The folder layout:
+:mod:`facejax.experiments`.
 """
 
 from __future__ import annotations
