@@ -251,3 +251,22 @@ def test_cli_export_simulate_fit(tmp_path, capsys):
     assert (fit / "activations.sto").exists() and (fit / "residuals.csv").exists()
     assert main(["neck", "fit", str(tmp_path / "missing.csv"), "--out", str(fit)]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_reach_pose_float32_start_then_float64_refinement():
+    """Constant excitations that reach a pose: float32 iterations then float64 refinement reach
+    float64 accuracy (far below float32's ~1e-7 rad), and the recovered excitations reproduce
+    the target through an independent rollout."""
+    model = D.make_neck(dtype=jnp.float64)
+    s0 = D.rest_state(model)
+    steps = 60
+    u_true = jnp.asarray(np.random.default_rng(2).uniform(0.0, 0.3, model.nmuscle))
+    r_goal = C.skull_rotation(model, D.final_state(model, s0, u_true, steps).q)
+    x0 = jnp.full(model.nmuscle, 0.1)
+    kw = dict(sigma=1e-3, effort=1e-4, maxiter=30, pose_tol=1e-9)
+    out = I.reach_pose(model, s0, r_goal, steps, x0, float32_tol=1e-4, **kw)
+    assert bool(out.lm.converged) and out.excitation.dtype == jnp.float64
+    reached = C.skull_rotation(model, D.final_state(model, s0, out.excitation, steps).q)
+    angle = float(jnp.linalg.norm(I.pose_residual(reached, r_goal)))
+    assert angle < 1e-9 and float(out.pose_error) < 1e-9
+    assert float(jnp.min(out.excitation)) >= 0.0 and float(jnp.max(out.excitation)) <= 1.0

@@ -33,8 +33,10 @@ reported beside.
   on Jacobians through the jitted 500-step rollout (3 residuals: one forward pass and a batch
   of three reverse passes for each of the first two evaluations and after a rejected step, a
   forward pass and a Broyden update otherwise), in float64 like the C MuJoCo it is compared
-  with, stopping below 1e-8 rad (``inverse_s`` after compilation, ``inverse_compile_s``
-  beside), and the same in float32 stopping below 1e-6 rad (``inverse_f32_*``); (b)
+  with, stopping below 1e-8 rad, its iterations down to 1e-4 rad run on a float32 copy of the
+  model (``float32_tol``: iterative refinement, the float64 phase removes float32's rounding)
+  (``inverse_s`` after compilation, ``inverse_compile_s`` beside), and the same purely in
+  float32 stopping below 1e-6 rad (``inverse_f32_*``); (b)
   ``scipy.optimize.minimize(method="L-BFGS-B")`` with 2-point finite-difference gradients
   (73 C MuJoCo rollouts per gradient), capped at ``--scipy-maxiter`` iterations and
   ``--scipy-time-cap`` seconds (``scipy_fd_stopped_by`` says what stopped it); its pose error
@@ -85,6 +87,7 @@ TARGET_DEG = (10.0, 0.0, 10.0)   # flex, lat, axial of the tension-control targe
 U0 = 0.1              # initial guess of both inverses
 POSE_TOL = 1e-8       # rad; facejax's float64 inverse stops below this pose error
 POSE_TOL_F32 = 1e-6   # rad; the float32 one (near float32's resolution of a rotation)
+FLOAT32_TOL = 1e-4    # rad; the float64 inverse iterates in float32 down to this error first
 TARGETS = {"ratio_vs_mjx": 1.0, "grad_compile_s_max": 20.0, "inverse_speedup": 30.0}
 
 
@@ -278,7 +281,7 @@ def facejax_inverse(model, r_goal, maxiter: int, pose_tol: float):
 
     def run(x):
         out = I.reach_pose(model, s0, r_goal_j, INVERSE_STEPS, x, sigma=SIGMA, effort=EFFORT,
-                           maxiter=maxiter, pose_tol=pose_tol)
+                           maxiter=maxiter, pose_tol=pose_tol, float32_tol=FLOAT32_TOL)
         return out.excitation, out.lm.iterations, out.lm.converged
 
     fit, compile_s = aot(run, x0)

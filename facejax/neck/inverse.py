@@ -519,17 +519,13 @@ class ReachResult(eqx.Module):
     lm: LMResult
 
 
-@eqx.filter_jit
-def reach_pose(model: D.NeckModel, state0: D.NeckState, r_target, steps: int, u0,
-               sigma: float = DYNAMIC_SIGMA, effort: float = 1e-4, maxiter: int = 30,
-               pose_tol: float = 1e-5, exact_jacobians: int | None = 2):
-    """72 constant excitations in [0, 1] whose ``steps``-step rollout from ``state0`` ends with
-    the skull at ``r_target`` (3, 3): ``min ‖ρ(R(q_T), R_*)‖²/σ² + ε Σu²`` (ρ:
-    :func:`pose_residual`) by :func:`box_levenberg_marquardt` (3 residuals; Jacobians through
-    the rollout, exact for the first ``exact_jacobians`` evaluations and after a rejected
-    step, Broyden-updated otherwise; None: always exact). Stops when the pose error is below
-    ``pose_tol`` (rad). ``steps`` is static. Jitted entry point."""
+def _to_float32(tree):
+    return jax.tree_util.tree_map(
+        lambda a: a.astype(jnp.float32) if eqx.is_inexact_array(a) else a, tree)
 
+
+def _reach(model, state0, r_target, steps, u0, sigma, effort, maxiter, pose_tol,
+           exact_jacobians) -> ReachResult:
     def residual(u):
         st = D.final_state(model, state0, u, steps)
         return pose_residual(C.skull_rotation(model, st.q), r_target) / sigma
@@ -543,6 +539,36 @@ def reach_pose(model: D.NeckModel, state0: D.NeckState, r_target, steps: int, u0
     # ‖residual‖ σ = 2 sin(θ/2): the angle from the last residual, without another rollout
     angle = 2.0 * jnp.arcsin(jnp.clip(0.5 * sigma * jnp.linalg.norm(lm.residual), 0.0, 1.0))
     return ReachResult(excitation=lm.x, pose_error=angle, lm=lm)
+
+
+@eqx.filter_jit
+def reach_pose(model: D.NeckModel, state0: D.NeckState, r_target, steps: int, u0,
+               sigma: float = DYNAMIC_SIGMA, effort: float = 1e-4, maxiter: int = 30,
+               pose_tol: float = 1e-5, exact_jacobians: int | None = 2,
+               float32_tol: float | None = None) -> ReachResult:
+    """72 constant excitations in [0, 1] whose ``steps``-step rollout from ``state0`` ends with
+    the skull at ``r_target`` (3, 3): ``min ‖ρ(R(q_T), R_*)‖²/σ² + ε Σu²`` (ρ:
+    :func:`pose_residual`) by :func:`box_levenberg_marquardt` (3 residuals; Jacobians through
+    the rollout, exact for the first ``exact_jacobians`` evaluations and after a rejected
+    step, Broyden-updated otherwise; None: always exact). Stops when the pose error is below
+    ``pose_tol`` (rad). ``steps`` is static. Jitted entry point.
+
+    ``float32_tol`` (rad), for a float64 model: iterate on a float32 copy of the model down to
+    that pose error first (its rollout costs half, measured on 2 cores), then refine in float64
+    from there (iterative refinement: the float64 phase fixes what float32 rounding left). The
+    result's ``lm.iterations`` counts both phases."""
+    if float32_tol is None or model.dt.dtype == jnp.float32:
+        return _reach(model, state0, r_target, steps, u0, sigma, effort, maxiter, pose_tol,
+                      exact_jacobians)
+    dtype = model.dt.dtype
+    coarse = _reach(_to_float32(model), _to_float32(state0), r_target.astype(jnp.float32),
+                    steps, u0.astype(jnp.float32), sigma, effort, maxiter, float32_tol,
+                    exact_jacobians)
+    # From a close start one exact Jacobian, then secant updates, finish the job.
+    fine = _reach(model, state0, r_target, steps, coarse.excitation.astype(dtype), sigma,
+                  effort, maxiter, pose_tol, None if exact_jacobians is None else 1)
+    return eqx.tree_at(lambda r: r.lm.iterations, fine,
+                       fine.lm.iterations + coarse.lm.iterations)
 
 
 def unreachable_frames(static: C.StaticSolution) -> np.ndarray:
