@@ -87,7 +87,7 @@ default)::
     equilibrium_cg_rtol = 1e-05         # equilibrium: relative CG tolerance
     equilibrium_cg_max_steps = 500      # equilibrium: CG iterations per Newton step
 
-    # Facial muscles: strength and activation dynamics (facejax.muscles; DeGroote-Fregly
+    # Facial muscles: strength and activation dynamics (facejax.muscles).
     [muscles]
     tau_act = 0.015     # activation time constant, s
     tau_deact = 0.05    # deactivation time constant, s
@@ -655,8 +655,9 @@ class IntegratorConfig(Section):
 
 @dataclasses.dataclass(frozen=True)
 class MusclesConfig(Section):
-    """Facial muscles: strength and activation dynamics (facejax.muscles; DeGroote-Fregly
-    force-length curves, whose integral is the muscle energy)."""
+    """Facial muscles: strength and activation dynamics (facejax.muscles).
+
+    The force-length curve is DeGroote-Fregly's: the muscle energy is its integral."""
 
     SECTION: ClassVar[str] = "muscles"
     tau_act: float = _f(0.015, "activation time constant, s", POSITIVE)

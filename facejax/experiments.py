@@ -514,9 +514,9 @@ def _sheet_frames(tl, times, most: int = 8) -> list[int]:
 def kind_simulate(cfg: Config, out: Path, progress) -> dict:
     """Roll the face out under ``experiment.expression`` or ``experiment.timeline`` for
     ``video.duration`` s at ``video.fps`` (the timeline file's own fps and duration are not
-    used) with ``integrator.kind`` (the rollout's own Newton/CG settings; ``integrator.dtype``),
-    on the face, tissue and muscles of the config; the neutral start is solved with the
-    ``integrator.equilibrium_*`` options. Files (as ``facejax simulate``): activations.csv,
+    used) with ``[integrator]`` (kind, substeps, the implicit Newton/CG options, dtype; the
+    neutral start solved with the ``equilibrium_*`` options), on the face, tissue and muscles
+    of the config. Files (as ``facejax simulate``): activations.csv,
     muscle_activation.csv, landmarks3d.csv, summary.json; with ``output.video`` video.mp4
     (``camera.width`` pixels square, ``video.fourcc``, ``video.supersample``, the landmarks
     drawn with ``video.overlay_landmarks``); with ``output.contact_sheet`` contact_sheet.png;
