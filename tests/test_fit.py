@@ -350,7 +350,7 @@ def test_frame_cost_pose_gradient_matches_finite_differences_on_the_patch(patch_
 
 def test_cold_start_fits_each_frame_as_if_alone():
     """``warm_start = false``: with no temporal prior, each frame of a clip is fitted exactly
-    as it would be on its own (from neutral, the tracker's pose), not from its predecessor."""
+    as it would be on its own (from neutral, the given pose), not from its predecessor."""
     import dataclasses
 
     from conftest import _patch_face
@@ -367,15 +367,15 @@ def test_cold_start_fits_each_frame_as_if_alone():
                           jnp.ones(4))
     cam = Camera(2000.0, 2000.0, 127.5, 127.5, np.eye(3), [0.0, 0.0, 0.3], 256, 256)
     obs = Observer(model, rb, cam, jnp.arange(model.nvert))
-    truth = np.zeros((3, NFIT))
-    truth[:, 35] = [0.02, 0.08, 0.05]  # the patch's lower half hangs on the jaw
-    pose = np.zeros((3, 6))
+    truth = np.zeros((2, NFIT))
+    truth[:, 35] = [0.02, 0.08]  # the patch's lower half hangs on the jaw
+    pose = np.zeros((2, 6))
     uv = np.stack([np.asarray(observe(obs, jnp.asarray(u), jnp.asarray(p))[0])
                    for u, p in zip(truth, pose, strict=True)])
     conf = np.ones(uv.shape[:2])
     s = FitSettings(pose="given", max_steps=4, temporal_weight=0.0, warm_start=False)
     cold = fit_frames(obs, uv, conf, pose, s)
-    alone = fit_frames(obs, uv[2:], conf[2:], pose[2:], s)
-    np.testing.assert_array_equal(cold.u[2], alone.u[0])
-    assert cold.iterations[2] == alone.iterations[0]
+    alone = fit_frames(obs, uv[1:], conf[1:], pose[1:], s)
+    np.testing.assert_array_equal(cold.u[1], alone.u[0])
+    assert cold.iterations[1] == alone.iterations[0]
     np.testing.assert_allclose(cold.u[:, 35], truth[:, 35], atol=2e-3)

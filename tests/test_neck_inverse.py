@@ -263,7 +263,8 @@ def test_reach_pose_float32_start_then_float64_refinement():
     u_true = jnp.asarray(np.random.default_rng(2).uniform(0.0, 0.3, model.nmuscle))
     r_goal = C.skull_rotation(model, D.final_state(model, s0, u_true, steps).q)
     x0 = jnp.full(model.nmuscle, 0.1)
-    kw = dict(sigma=1e-3, effort=1e-4, maxiter=30, pose_tol=1e-9)
+    # Exact Jacobians throughout: half the compilation (the secant path has its own test).
+    kw = dict(sigma=1e-3, effort=1e-4, maxiter=30, pose_tol=1e-9, exact_jacobians=None)
     out = I.reach_pose(model, s0, r_goal, steps, x0, float32_tol=1e-4, **kw)
     assert bool(out.lm.converged) and out.excitation.dtype == jnp.float64
     reached = C.skull_rotation(model, D.final_state(model, s0, out.excitation, steps).q)
