@@ -474,8 +474,8 @@ def main(argv=None) -> int:
         f"{res['numpy_sparse_steps_per_s']:.1f}); ratio {res['ratio_vs_numpy']:.2f}")
     bench_grad(res, model, dt, cfg)
     traj = bench_implicit(res, model, cfg)
-    log(f"implicit: {res['implicit_s_per_step']:.2f} s per 1/30 s step, realtime factor "
-        f"{res['realtime_factor_implicit']:.3g}")
+    log(f"implicit: {res['implicit_s_per_step']:.2f} s per {res['implicit_dt_s']:.3g} s step, "
+        f"realtime factor {res['realtime_factor_implicit']:.3g}")
     bench_equilibrium(res, model)
     log(f"equilibrium: {res['equilibrium_s']:.2f} s, sag {res['equilibrium_sag_max_m']:.3g} m")
     # last: it switches jax to float64 for the reference
