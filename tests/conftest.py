@@ -39,6 +39,29 @@ def _patch_face(n: int = 7, radius: float = 0.1, size: float = 0.04, thickness: 
         texture=np.full((4, 4, 3), 200, np.uint8), name="patch")
 
 
+def _jaw_patch_observer():
+    """An :class:`~facejax.fit.observe.Observer` of a 5×5 patch without muscles whose lower
+    half hangs on the jaw (float64, 4 random modes, every vertex a feature): frame fits whose
+    only identifiable control is ``jaw_open``."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from facejax import reduced as R
+    from facejax.face import build_face_model
+    from facejax.fit.observe import Observer
+    from facejax.vision.camera import Camera
+
+    face = _patch_face(5)
+    face = dataclasses.replace(face, mandible=(face.vertices[:, 1] < 0).astype(float))
+    model = build_face_model(face, with_muscles=False, dtype=np.float64)
+    q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(3 * model.nfree, 4)))
+    rb = R.with_stiffness(model, model.rest, jnp.asarray(q.reshape(model.nfree, 3, 4)),
+                          jnp.ones(4))
+    cam = Camera(2000.0, 2000.0, 127.5, 127.5, np.eye(3), [0.0, 0.0, 0.3], 256, 256)
+    return Observer(model, rb, cam, jnp.arange(model.nvert))
+
+
 @pytest.fixture
 def patch_face():
     return _patch_face()

@@ -351,22 +351,12 @@ def test_frame_cost_pose_gradient_matches_finite_differences_on_the_patch(patch_
 def test_cold_start_fits_each_frame_as_if_alone():
     """``warm_start = false``: with no temporal prior, each frame of a clip is fitted exactly
     as it would be on its own (from neutral, the given pose), not from its predecessor."""
-    import dataclasses
-
-    from conftest import _patch_face
+    from conftest import _jaw_patch_observer
 
     from facejax.fit.frame import FitSettings, fit_frames
-    from facejax.fit.observe import NFIT, Observer, observe
-    from facejax.vision.camera import Camera
+    from facejax.fit.observe import NFIT, observe
 
-    face = _patch_face(5)
-    face = dataclasses.replace(face, mandible=(face.vertices[:, 1] < 0).astype(float))
-    model = build_face_model(face, with_muscles=False, dtype=np.float64)
-    q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(3 * model.nfree, 4)))
-    rb = R.with_stiffness(model, model.rest, jnp.asarray(q.reshape(model.nfree, 3, 4)),
-                          jnp.ones(4))
-    cam = Camera(2000.0, 2000.0, 127.5, 127.5, np.eye(3), [0.0, 0.0, 0.3], 256, 256)
-    obs = Observer(model, rb, cam, jnp.arange(model.nvert))
+    obs = _jaw_patch_observer()
     truth = np.zeros((2, NFIT))
     truth[:, 35] = [0.02, 0.08]  # the patch's lower half hangs on the jaw
     pose = np.zeros((2, 6))

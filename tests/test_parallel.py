@@ -103,7 +103,7 @@ def test_in_process_single_device_and_errors():
 
 
 FIT_SCRIPT = textwrap.dedent("""
-    import dataclasses, sys, json
+    import sys, json
     sys.path.insert(0, {tests!r})
     from facejax.xla_flags import set_xla_cpu_flags
     set_xla_cpu_flags()
@@ -111,24 +111,13 @@ FIT_SCRIPT = textwrap.dedent("""
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
-    from conftest import _patch_face
-    from facejax import reduced as R
-    from facejax.face import build_face_model
+    from conftest import _jaw_patch_observer
     from facejax.fit.frame import FitSettings, fit_frames
-    from facejax.fit.observe import NFIT, Observer, observe
+    from facejax.fit.observe import NFIT, observe
     from facejax.parallel import batch_mesh
-    from facejax.vision.camera import Camera
 
     assert jax.device_count() == 4, jax.devices()
-    face = _patch_face(5)
-    face = dataclasses.replace(face, mandible=(face.vertices[:, 1] < 0).astype(float))
-    model = build_face_model(face, with_muscles=False, dtype=np.float64)
-    rng = np.random.default_rng(0)
-    q, _ = np.linalg.qr(rng.normal(size=(3 * model.nfree, 4)))
-    rb = R.with_stiffness(model, model.rest, jnp.asarray(q.reshape(model.nfree, 3, 4)),
-                          jnp.ones(4))
-    cam = Camera(2000.0, 2000.0, 127.5, 127.5, np.eye(3), [0.0, 0.0, 0.3], 256, 256)
-    obs = Observer(model, rb, cam, jnp.arange(model.nvert))
+    obs = _jaw_patch_observer()
     jaw = 35  # the patch has no muscles; its lower half hangs on the jaw
     truth = np.zeros((4, NFIT))
     truth[:, jaw] = np.linspace(0.02, 0.08, 4)

@@ -126,14 +126,24 @@ def residual_vector(obs: Observer, s: FitSettings, u, pose, d: FrameData) -> jax
     return residual_at(obs, s, u, pose, equilibrium_q(obs, u, d.q0), d)
 
 
+def data_residual(obs: Observer, u, pose, q, target, weight) -> jax.Array:
+    """(2n,) px: the confidence-weighted reprojection error of the face at reduced
+    coordinates ``q``, scaled so that its squared norm is the weighted mean px²."""
+    uv = project_points(obs, pose, points_3d(obs, u, q))
+    w = weight / jnp.maximum(jnp.sum(weight), 1e-12)
+    return ((uv - target) * jnp.sqrt(w)[:, None]).ravel()
+
+
+def activation_prior(s: FitSettings, u) -> list[jax.Array]:
+    """The L2 and smooth-L1 (sparsity) residuals of controls ``u`` (any shape)."""
+    return [jnp.sqrt(s.l2_weight) * u,
+            jnp.sqrt(s.sparsity_weight) * u / (u * u + SPARSITY_EPS**2) ** 0.25]
+
+
 def residual_at(obs: Observer, s: FitSettings, u, pose, q, d: FrameData) -> jax.Array:
     """:func:`residual_vector` with the face at reduced coordinates ``q`` (no solve)."""
-    uv = project_points(obs, pose, points_3d(obs, u, q))
-    w = d.weight / jnp.maximum(jnp.sum(d.weight), 1e-12)
-    data = ((uv - d.target) * jnp.sqrt(w)[:, None]).ravel()
     pairs = symmetric_pairs()
-    parts = [data, jnp.sqrt(s.l2_weight) * u,
-             jnp.sqrt(s.sparsity_weight) * u / (u * u + SPARSITY_EPS**2) ** 0.25]
+    parts = [data_residual(obs, u, pose, q, d.target, d.weight), *activation_prior(s, u)]
     if s.symmetry_weight > 0:
         parts.append(jnp.sqrt(s.symmetry_weight) * (u[pairs[:, 0]] - u[pairs[:, 1]]))
     if s.temporal_weight > 0:
@@ -430,9 +440,9 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
                                             jnp.zeros(obs.basis.rank, dtype)))
         compile_s = time.perf_counter() - t
     warm = settings.warm_start
+    cold = np.zeros(NFIT)
     for k0 in range(0, nframe, B):
         ks = np.arange(k0, min(nframe, k0 + B))
-        cold = np.zeros(NFIT)
         start_u = np.stack([u0[k] if u0 is not None else u_prev if warm else cold for k in ks])
         start_pose = np.stack([pose_prev if settings.pose == "joint" and warm else pose0[k]
                                for k in ks])

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from facejax.controls import face_controls
-from facejax.fit.frame import SPARSITY_EPS, FitSettings
+from facejax.fit.frame import FitSettings, activation_prior, data_residual
 from facejax.fit.observe import (
     FIT_INDEX,
     NFIT,
@@ -127,16 +127,9 @@ def step(obs: Observer, dyn: ReducedDynamics, carry, e):
     return (z, (z - q) / dt, a), (z, u, ainv_at(z))
 
 
-def _frame_residual(obs, u, q, pose, target, weight):
-    uv = project_points(obs, pose, points_3d(obs, u, q))
-    w = weight / jnp.maximum(jnp.sum(weight), 1e-12)
-    return ((uv - target) * jnp.sqrt(w)[:, None]).ravel()
-
-
 def _prior_residual(s: FitSettings, e):
     """The regularisers of the excitations (nframe, NFIT) as one residual vector."""
-    parts = [jnp.sqrt(s.l2_weight) * e.ravel(),
-             (jnp.sqrt(s.sparsity_weight) * e / (e * e + SPARSITY_EPS**2) ** 0.25).ravel()]
+    parts = [p.ravel() for p in activation_prior(s, e)]
     if s.temporal_weight > 0:
         parts.append(jnp.sqrt(s.temporal_weight) * (e[1:] - e[:-1]).ravel())
     return jnp.concatenate(parts)
@@ -154,7 +147,7 @@ def sequence_residual(e, obs, dyn, carry0, s: FitSettings, target, weight, poses
     """The stacked residual of the clip: every frame's weighted px error of the rollout of
     ``e`` (nframe, NFIT), then the regularisers (its squared norm is the sequence cost)."""
     qs, us = rollout(obs, dyn, carry0, e)
-    data = jax.vmap(lambda u, q, p, t, w: _frame_residual(obs, u, q, p, t, w))(
+    data = jax.vmap(lambda u, q, p, t, w: data_residual(obs, u, p, q, t, w))(
         us, qs, poses, target, weight)
     return jnp.concatenate([data.ravel(), _prior_residual(s, e)])
 
@@ -184,7 +177,7 @@ def sequence_jacobian(e, obs, dyn, carry0, s: FitSettings, target, weight, poses
         du = jnp.concatenate([da, de[nm:]])
         coupling = control_coupling(model, obs.basis, _controls(obs, u), q) @ select
         dq = ainv @ (inertia @ sq + dyn.mass @ sqd / dt - coupling @ du)
-        res = lambda uu, qq: _frame_residual(obs, uu, qq, pose, tgt, w)  # noqa: E731
+        res = lambda uu, qq: data_residual(obs, uu, pose, qq, tgt, w)  # noqa: E731
         jac = jax.jacfwd(res)(u, q) @ du + jax.jacfwd(res, argnums=1)(u, q) @ dq
         return (new_state, dq, (dq - sq) / dt, da), (res(u, q), jac)
 
@@ -266,6 +259,8 @@ def fit_sequence(obs: Observer, uv, confidence, poses, frame_fit, fps: float,
             break
         converged = f - f_try <= settings.tol * f
         e = e_try
+        if converged or steps >= max_steps:  # the last step's Jacobian would go unused
+            break
         r, jac = (np.asarray(a, np.float64)
                   for a in sequence_jacobian(jnp.asarray(e, dtype), *args))
         f = float(r @ r)
