@@ -138,6 +138,7 @@ default)::
     max_steps = 8                   # solver iterations per frame
     sequence_steps = 8              # sequence mode: Gauss–Newton steps over the whole clip
     tol = 1e-05                     # solver tolerance (relative)
+    step_tol = 0.001                # box_gauss_newton: stop after a full step below this
     kkt_tol = 0.2                   # converged: projected gradient below (px² per unit)
     l2_weight = 0.001               # L2 regularisation of the activations
     sparsity_weight = 0.001         # sparsity (L1-like) regularisation of the activations
@@ -782,6 +783,8 @@ class FitConfig(Section):
     sequence_steps: int = _f(8, "sequence mode: Gauss–Newton steps over the whole clip",
                              Interval(1, 10**6))
     tol: float = _f(1e-5, "solver tolerance (relative)", POSITIVE)
+    step_tol: float = _f(1e-3, "box_gauss_newton: stop after a full step below this",
+                         POSITIVE)
     kkt_tol: float = _f(0.2, "converged: projected gradient below (px² per unit)",
                         POSITIVE)
     l2_weight: float = _f(1e-3, "L2 regularisation of the activations", NONNEGATIVE)

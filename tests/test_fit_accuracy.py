@@ -75,15 +75,18 @@ def test_noise_free_landmarks_recover_activations(tmp_path):
 
 
 @pytest.mark.slow  # renders, tracks and fits a clip: minutes on 2 cores
-@pytest.mark.xfail(reason="target not met yet: measured RMSE 0.062 (seed 4177) and 0.094 (seed "
-                   "2031) with 0.3-0.6 px residuals; the optical-flow tracks drift on the "
-                   "cheeks and nose and regularisation does not remove a bias", strict=False)
-def test_tracked_video_features_recover_activations(tmp_path):
+@pytest.mark.parametrize("seed", [4177, 7019])
+@pytest.mark.xfail(reason="target not met: measured 0.063 (seed 4177: AU1+AU10+AU12) and 0.11 "
+                   "(seed 7019: AU1+AU4+AU9) at 0.26-0.32 px residuals. Seed 7019's nose tip "
+                   "and a nostril move 2.6 and 4.9 px but are tracked at 1.1 and 1.9 px with "
+                   "confidence ~0.9 (the nose's shading does not move with its skin), so "
+                   "procerus, nasalis and levator labii alaeque nasi come out low", strict=False)
+def test_tracked_video_features_recover_activations(tmp_path, seed):
     """Features tracked from the rendered video: activation RMSE <= 0.06."""
     from facejax.commands.fit import _track_video
     from facejax.fit.io import read_truth
 
-    folder = _clip(tmp_path / "clip", seed=4177)
+    folder = _clip(tmp_path / "clip", seed=seed)
     feats = _track_video(folder / "video.mp4", tmp_path / "tracking", NullProgress())
     _, fit, ident = _fit(feats)
     rmse = _activation_rmse(fit.u, read_truth(folder, len(fit.u)), ident["unidentifiable"])

@@ -80,6 +80,7 @@ class FitSettings:
     max_steps: int = 8
     sequence_steps: int = 8
     tol: float = 1e-5
+    step_tol: float = 1e-3
     kkt_tol: float = 0.2  # px² per unit: converged when no 0.01 control step gains 0.002 px²
     l2_weight: float = 1e-3
     sparsity_weight: float = 1e-3
@@ -271,8 +272,10 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
     assembled once (:func:`facejax.fit.observe.linearization`), giving ∂q/∂u = −H⁻¹ ∂²Π/∂q∂u
     without tangent solves, and its inverse is the Newton matrix of the line search's
     equilibrium solves (one or two BFGS updates each). The loop carries q, so nothing is
-    solved twice, and it ends holding the residual and Jacobian at its answer (the
-    optimality check needs no extra gradient)."""
+    solved twice, and it ends holding the residual at its answer and the Jacobian there, or,
+    after a full step below ``step_tol`` (or a negligible decrease), at the point one step
+    before: the optimality check and the next frame's start need no extra assembly (one of
+    the ~3 per frame: ~25 % of the time, measured)."""
     n = u0.shape[0]
     big = jnp.full(6, 1e6, u0.dtype)
     lo_t, hi_t = jnp.concatenate([lo, -big]), jnp.concatenate([hi, big])
@@ -330,9 +333,19 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
             ok = fn < f
             th_new = jnp.where(ok, th + t * step, th)
             q_new = jnp.where(ok, qn, q)
-            rn, jn, hn, dn = jax.lax.cond(ok, lambda a: linearize(a[0], a[1]),
-                                          lambda a: a[2:], (th_new, q_new, r, jac, hinv, dq_du))
-            small = ok & (f - fn <= s.tol * jnp.maximum(f, 1e-12))
+            # A negligible decrease, or a full step below step_tol in every parameter (the
+            # next one, on a nearly linear problem, is smaller still), ends the loop.
+            small = ok & ((f - fn <= s.tol * jnp.maximum(f, 1e-12))
+                          | ((t == 1.0) & (jnp.max(jnp.abs(step)) <= s.step_tol)))
+
+            def keep(a):
+                # A rejected step leaves the point as it was; a negligible one ends the loop
+                # within tol of the last linearization, which then stands in for a new one
+                # (the next frame's start and the KKT flag): one Hessian assembly less.
+                return jnp.where(ok, res(a[0], a[1]), a[2]), *a[3:]
+
+            rn, jn, hn, dn = jax.lax.cond(ok & ~small, lambda a: linearize(a[0], a[1]), keep,
+                                          (th_new, q_new, r, jac, hinv, dq_du))
             return th_new, q_new, hn, dn, rn, jn, k + 1, ~ok, small
 
         return jax.lax.cond(done, lambda _: (th, q, hinv, dq_du, r, jac, k, jnp.zeros((), bool),
