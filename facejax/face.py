@@ -42,6 +42,7 @@ class FaceModel(eqx.Module):
     # topology (integer arrays)
     spring_ij: jax.Array  # (nspring, 2)
     prism_nodes: jax.Array  # (nprism, 6)
+    prism_sign: jax.Array  # (nprism,) ±1, the orientation of each prism's node order
     prism_layer: jax.Array  # (nprism,)
     node_vertex: jax.Array  # (nfree,) column (surface vertex) of each free node
     # parameters (float arrays)
@@ -176,7 +177,8 @@ def build_face_model(face: FaceMesh, params: TissueParams = TissueParams(),
         biphasic_strain=f(params.biphasic_strain), biphasic_ratio=f(params.biphasic_ratio),
         biphasic_width=f(params.biphasic_width), damping_time=f(params.damping_time),
         mass_damping=f(params.mass_damping),
-        prism_rest_volume=f(lat.prism_volume), volume_modulus_ratio=f(params.volume_modulus_ratio),
+        prism_sign=i(lat.prism_sign), prism_rest_volume=f(lat.prism_volume),
+        volume_modulus_ratio=f(params.volume_modulus_ratio),
         node_mass=f(lat.node_mass), rest=f(lat.rest[:nfree]), bone_rest=f(lat.rest[nfree:]),
         bone_normal_rest=f(lat.bone_normal), mandible=f(face.mandible), hinge=f(face.hinge),
         contact_k=f(params.contact_stiffness_ratio * node_k[:nfree]), contact_margin=f(margin),
@@ -292,8 +294,8 @@ def tissue_energy(model: FaceModel, x: jax.Array, bone: jax.Array) -> jax.Array:
     e_spring = tf.spring_energy(xa, model.spring_ij, model.spring_rest, model.spring_k(),
                                 model.biphasic_strain, model.biphasic_ratio, model.biphasic_width)
     kappa = model.volume_modulus_ratio * model.layer_modulus[model.prism_layer]
-    e_volume = tf.volume_energy(xa, model.prism_nodes, model.prism_rest_volume,
-                                kappa)
+    e_volume = tf.volume_energy(xa, model.prism_nodes, model.prism_sign,
+                                model.prism_rest_volume, kappa)
     return e_spring + e_volume
 
 

@@ -22,8 +22,9 @@ from facejax.tissue import forces as tf
 
 
 def _prism_volume_local(p: jax.Array) -> jax.Array:
-    """() m³: the volume of one prism from its six nodes ``p`` (6, 3), as in the lattice."""
-    return tf.prism_volume(p, jnp.arange(6)[None])[0]
+    """() m³: the volume of one prism from its six nodes ``p`` (6, 3) in counter-clockwise
+    order, as in the lattice (the model's ``prism_sign`` corrects the clockwise ones)."""
+    return tf.prism_volume(p, jnp.arange(6)[None], 1)[0]
 
 
 def _volume_third_derivative(dtype) -> jax.Array:
@@ -49,7 +50,8 @@ def _spring_hessians(model: FaceModel, xa: jax.Array) -> jax.Array:
 def _prism_hessians(model: FaceModel, xa: jax.Array) -> jax.Array:
     """(nprism, 18, 18) N/m: Hessian of ½ κ V₀ (V/V₀ − 1)² in the prism's node coordinates."""
     p = xa[model.prism_nodes].reshape(-1, 18)
-    hv = (p @ _volume_third_derivative(p.dtype).reshape(18, -1)).reshape(-1, 18, 18)
+    sign = model.prism_sign.astype(p.dtype)[:, None]
+    hv = (sign * (p @ _volume_third_derivative(p.dtype).reshape(18, -1))).reshape(-1, 18, 18)
     g = 0.5 * jnp.einsum("pab,pb->pa", hv, p)  # ∇V: V is homogeneous of degree 3
     v = jnp.sum(g * p, -1) / 3.0
     v0 = model.prism_rest_volume

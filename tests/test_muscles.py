@@ -7,7 +7,13 @@ import pytest
 from jax.test_util import check_grads
 
 from facejax.controls import CONTROL_NAMES, face_controls
-from facejax.face import Controls, build_face_model, kinematic_guess, potential_energy
+from facejax.face import (
+    Controls,
+    build_face_model,
+    kinematic_guess,
+    potential_energy,
+    rotate_about_axis,
+)
 from facejax.integrate import EquilibriumSolver, ImplicitEuler, equilibrium, simulate
 from facejax.mesh.generic import generic_face
 from facejax.muscles import hill
@@ -121,18 +127,21 @@ def test_musculature_of_a_mirrored_face_is_the_mirrored_musculature(face):
 
 
 def test_mirrored_activations_give_mirrored_displacements(model, neutral, face):
-    """Left muscles on the face vs right muscles on its mirror image. The tissue lattice is not
-    exactly mirror-equivariant (each prism's tetrahedral split and its non-unique NNLS spring
-    fit follow the triangle's vertex order, which mirroring reverses): rest nodes differ by up to
-    2 mm at level 0, which bounds how well the responses can agree."""
+    """Left muscles on the face vs right muscles on its mirror image: the lattice depends only
+    on the geometry and the vertex numbering, not on the order in which each triangle lists
+    its vertices (which mirroring reverses), so the responses agree to solver precision."""
     mface = _mirrored(face)
     mmodel = build_face_model(mface, dtype=np.float64)
     mneutral = equilibrium(mmodel, Controls.zeros(mmodel), solver=SOLVER)
+    flip = np.array([-1.0, 1.0, 1.0])
+    np.testing.assert_allclose(np.asarray(mmodel.rest) * flip, np.asarray(model.rest),
+                               atol=1e-15)
     dl = _skin_shift(model, neutral, zygomaticus_major_l=0.7, depressor_labii_inferioris_l=0.4)
     dr = _skin_shift(mmodel, mneutral, zygomaticus_major_r=0.7,
                      depressor_labii_inferioris_r=0.4)
     assert np.abs(dl).max() > 3e-3
-    np.testing.assert_allclose(dr * [-1, 1, 1], dl, atol=0.12 * np.abs(dl).max())
+    # measured 5e-12 of the largest shift (12 % before the lattice ignored the vertex order)
+    np.testing.assert_allclose(dr * flip, dl, atol=1e-6 * np.abs(dl).max())
     # and the activated side is the one that moves
     corner_l, corner_r = face.landmarks["cheilion_l"], face.landmarks["cheilion_r"]
     assert dl[corner_l, 1] > 3 * abs(dl[corner_r, 1])
@@ -184,9 +193,14 @@ def test_jaw_open_parts_the_lips_as_the_hinge_predicts(model, neutral, face):
     x0 = np.asarray(neutral.x[: model.nvert])
     gap0 = np.linalg.norm(x0[top] - x0[bottom])
     gap = np.linalg.norm(x0[top] + d[top] - x0[bottom] - d[bottom])
-    # The lower lip's point on a rigid mandible moves on a circle about the hinge axis.
-    r = np.linalg.norm((x0[bottom] - model.hinge.mean(0))[1:])
-    predicted = 2 * r * np.sin(theta / 2)
+    # The hinge's prediction: the lower lip's point carried rigidly about the hinge axis, the
+    # upper lip's left where it was. The soft lips part ~80 % of that (measured 0.805): the
+    # lower lip lags its bone by ~2 mm and the upper one is drawn ~2 mm down at the corners.
+    left, right = np.asarray(model.hinge)
+    axis = (left - right) / np.linalg.norm(left - right)
+    carried = np.asarray(rotate_about_axis(x0[bottom], 0.5 * (left + right), axis,
+                                           np.asarray(theta)))
+    predicted = np.linalg.norm(x0[top] - carried) - gap0
     assert gap - gap0 == pytest.approx(predicted, rel=0.2)
 
 

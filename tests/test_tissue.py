@@ -64,6 +64,39 @@ def test_lattice_counts_and_mass(patch_face):
     assert lat.fit_error < 0.5
 
 
+def test_lattice_ignores_the_order_a_triangle_lists_its_vertices():
+    """Rotating each triangle's vertex list changes nothing: the prisms' tetrahedral split and
+    spring fit follow the vertex numbering only (so a mirrored face gets the mirrored lattice)."""
+    import dataclasses
+
+    from facejax.mesh import generic_face
+
+    face = generic_face(0)
+    shift = np.random.default_rng(3).integers(0, 3, face.nface)
+    rolled = np.stack([np.roll(t, k) for t, k in zip(face.faces, shift, strict=True)])
+    a, b = build_lattice(face), build_lattice(dataclasses.replace(face, faces=rolled))
+    np.testing.assert_array_equal(a.prism_nodes, b.prism_nodes)
+    np.testing.assert_array_equal(a.prism_sign, b.prism_sign)
+    np.testing.assert_array_equal(a.spring_ij, b.spring_ij)
+    np.testing.assert_allclose(b.rest, a.rest, rtol=0, atol=1e-15)  # normals: rounding only
+    np.testing.assert_allclose(b.spring_k_unit, a.spring_k_unit, rtol=0,
+                               atol=1e-9 * a.spring_k_unit.max())
+    np.testing.assert_allclose(b.prism_volume, a.prism_volume, rtol=1e-12)
+    assert np.all(a.prism_volume > 0) and set(np.unique(a.prism_sign)) == {-1, 1}
+    # The tets are conforming: two prisms that share a side face split it the same way.
+    from facejax.tissue.lattice import PRISM_TETS
+
+    diagonals = {}
+    for nodes in a.prism_nodes:
+        for tet in nodes[PRISM_TETS]:
+            for u in tet:
+                for w in tet:
+                    if u // face.nvert < w // face.nvert and u % face.nvert != w % face.nvert:
+                        face_key = (u // face.nvert, *sorted((u % face.nvert, w % face.nvert)))
+                        diagonals.setdefault(face_key, set()).add((u, w))
+    assert all(len(d) == 1 for d in diagonals.values())
+
+
 def test_forces_are_minus_energy_gradient(model):
     """The spring force written from the biphasic law equals −∇ of the spring energy."""
     rng = np.random.default_rng(0)
@@ -130,7 +163,8 @@ def _point_spring(k=50.0, mass=1e-3, length=0.01) -> FaceModel:
     f64 = jnp.float64
     return FaceModel(
         nvert=1, nfree=1, spring_ij=jnp.array([[0, 1]], jnp.int32),
-        prism_nodes=jnp.zeros((0, 6), jnp.int32), prism_layer=jnp.zeros((0,), jnp.int32),
+        prism_nodes=jnp.zeros((0, 6), jnp.int32), prism_sign=jnp.zeros((0,), jnp.int32),
+        prism_layer=jnp.zeros((0,), jnp.int32),
         node_vertex=jnp.zeros((1,), jnp.int32),
         spring_rest=jnp.array([length]), spring_k_unit=jnp.array([[k, 0.0, 0.0]]),
         layer_modulus=jnp.array([1.0, 1.0, 1.0]), biphasic_strain=jnp.array(10.0, f64),

@@ -7,8 +7,9 @@ The same semi-implicit Euler step as ``facejax.integrate.ExplicitEuler`` on a
   along each spring (the derivative of ``forces.spring_energy``), strain ``s = |d|/L − 1``;
 - Kelvin–Voigt spring damping ``γ ė`` along the spring and mass drag ``−α m v``;
 - volume preservation: ``∂E/∂V = κ (V/V₀ − 1)`` times the gradient of the prism volume, the
-  sum over the three tets of ``lattice.PRISM_TETS`` of ``−det(e₁, e₂, e₃)/6``, whose gradient
-  is a cross product of two edges per node;
+  sum over the three tets of ``lattice.PRISM_TETS`` of ``−s det(e₁, e₂, e₃)/6`` (s: the prism's
+  orientation sign, ``FaceModel.prism_sign``), whose gradient is a cross product of two edges
+  per node;
 - the skull-contact penalty ``½ k softplus_{w}(margin − gap)²`` with ``w = margin/4``;
 - gravity and the external load, then ``v += dt F/m``, ``x += dt v`` and the projection out of
   the skull.
@@ -60,6 +61,7 @@ class NumpyTissue:
         self.prism_flat = prism.ravel()
         self.tets = np.asarray(PRISM_TETS, np.intp)  # (3, 4) tets of each prism
         self.v0 = a(model.prism_rest_volume)
+        self.sign = a(model.prism_sign).astype(self.dtype)  # orientation of each node order
         self.kappa = (a(model.volume_modulus_ratio) * a(model.layer_modulus)[a(model.prism_layer)]
                       ).astype(self.dtype)
         self.kappa_over_v0 = (self.kappa / self.v0).astype(self.dtype)
@@ -143,7 +145,7 @@ class NumpyTissue:
             force = np.asarray(self._spring_matrix @ f)
         else:
             force = self._scatter(np.concatenate([f, -f]), self.sij, nnode)[:nfree]
-        # volume preservation: F = −κ (V/V₀ − 1) ∂V/∂p, V = −Σ_tets det / 6
+        # volume preservation: F = −κ (V/V₀ − 1) ∂V/∂p, V = −s Σ_tets det / 6
         p = np.take(xa, self.prism_flat, axis=0).reshape(-1, 6, 3)  # (nprism, 6, 3)
         grad = np.zeros_like(p)  # ∂(Σ det)/∂p, prism-local
         vol6 = np.zeros(p.shape[0], self.dtype)
@@ -156,8 +158,9 @@ class NumpyTissue:
             grad[:, t[2]] += c31
             grad[:, t[3]] += c12
             grad[:, t[0]] -= c23 + c31 + c12
-        # F = −dE/dV · dV/dp = −κ (V/V₀ − 1) · (−grad / 6) = κ (V/V₀ − 1) grad / 6
-        coef = self.kappa_over_v0 * (vol6 / 6) - self.kappa
+        # V = s·vol6/6 (s the prism's orientation sign), so
+        # F = −dE/dV · dV/dp = −κ (V/V₀ − 1) · (−s grad / 6) = s κ (V/V₀ − 1) grad / 6
+        coef = self.sign * (self.kappa_over_v0 * (self.sign * vol6 / 6) - self.kappa)
         fp = (coef / 6)[:, None, None] * grad
         if self.scatter == "sparse":
             force += self._prism_matrix @ fp.reshape(-1, 3)

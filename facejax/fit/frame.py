@@ -275,7 +275,7 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
     solved twice, and it ends holding the residual at its answer and the Jacobian there, or,
     after a full step below ``step_tol`` (or a negligible decrease), at the point one step
     before: the optimality check and the next frame's start need no extra assembly (one of
-    the ~3 per frame: ~25 % of the time, measured)."""
+    the ~3 per frame: up to ~20 % of the time, depending on how far frames are apart)."""
     n = u0.shape[0]
     big = jnp.full(6, 1e6, u0.dtype)
     lo_t, hi_t = jnp.concatenate([lo, -big]), jnp.concatenate([hi, big])
@@ -339,9 +339,7 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
                           | ((t == 1.0) & (jnp.max(jnp.abs(step)) <= s.step_tol)))
 
             def keep(a):
-                # A rejected step leaves the point as it was; a negligible one ends the loop
-                # within tol of the last linearization, which then stands in for a new one
-                # (the next frame's start and the KKT flag): one Hessian assembly less.
+                # The last linearization stands in for the next frame's start and the KKT flag.
                 return jnp.where(ok, res(a[0], a[1]), a[2]), *a[3:]
 
             rn, jn, hn, dn = jax.lax.cond(ok & ~small, lambda a: linearize(a[0], a[1]), keep,

@@ -53,20 +53,21 @@ def spring_damping_force(x, v, spring_ij, spring_gamma, nnode):
     return (jax.ops.segment_sum(f, i, nnode) - jax.ops.segment_sum(f, j, nnode))
 
 
-def prism_volume(x, prism_nodes):
-    """(nprism,) current volumes of prisms split into the tetrahedra of lattice.PRISM_TETS, m³."""
+def prism_volume(x, prism_nodes, prism_sign):
+    """(nprism,) current volumes of prisms split into the tetrahedra of lattice.PRISM_TETS, m³
+    (``prism_sign`` (nprism,): each node order's orientation, see ``Lattice.prism_sign``)."""
     # Static unrolled indexing: a gather over the small tet axis is far slower on XLA:CPU.
     p = [x[prism_nodes[:, k]] for k in range(6)]
     total = 0.0
     for a, b, c, d in PRISM_TETS.tolist():
         e1, e2, e3 = p[b] - p[a], p[c] - p[a], p[d] - p[a]
         total = total + jnp.sum(e1 * jnp.cross(e2, e3), axis=-1)
-    return -total / 6.0
+    return -prism_sign * total / 6.0
 
 
-def volume_energy(x, prism_nodes, prism_rest_volume, prism_kappa):
+def volume_energy(x, prism_nodes, prism_sign, prism_rest_volume, prism_kappa):
     """Volume preservation: Σ ½ κ V₀ (V / V₀ − 1)² over prisms (Lee et al. 1995). Joules."""
-    ratio = prism_volume(x, prism_nodes) / prism_rest_volume - 1.0
+    ratio = prism_volume(x, prism_nodes, prism_sign) / prism_rest_volume - 1.0
     return jnp.sum(0.5 * prism_kappa * prism_rest_volume * ratio**2)
 
 

@@ -26,7 +26,9 @@ from facejax.mesh.facemesh import FaceMesh
 NLAYER = 3  # free node surfaces (epidermis, dermis/fat, fascia); the bone surface is the 4th
 LAYER_NAMES = ("dermis", "fat", "muscle")
 
-# Prism-local node order: top triangle (0, 1, 2), bottom triangle (3, 4, 5) below it.
+# Prism-local node order: top triangle (0, 1, 2), bottom triangle (3, 4, 5) below it, each in
+# ascending vertex index (so the tetrahedral split below depends only on the vertex numbering,
+# not on how a triangle lists its vertices: a mirrored face gets the mirrored lattice).
 _MAX_THINNING = 40
 
 _PRISM_SPRINGS = np.array(
@@ -34,7 +36,9 @@ _PRISM_SPRINGS = np.array(
      (0, 3), (1, 4), (2, 5),  # vertical edges
      (0, 4), (1, 3), (1, 5), (2, 4), (2, 3), (0, 5)],  # side-face diagonals
 )
-# Three tetrahedra that fill a prism (for volumes); consistent with the diagonals above.
+# Three tetrahedra that fill a prism (for volumes). With ascending local order each side face is
+# split along the diagonal from the top of its higher-numbered vertex, the same in both prisms
+# that share it: the tets tile the lattice.
 PRISM_TETS = np.array([(0, 1, 2, 3), (1, 2, 3, 4), (2, 3, 4, 5)])
 
 
@@ -82,7 +86,10 @@ class Lattice:
       spring_ij: (nspring, 2) node index pairs.
       spring_rest: (nspring,) rest lengths, m.
       spring_k_unit: (nspring, NLAYER) stiffness per unit modulus of each layer, m (N/m per Pa).
-      prism_nodes: (nprism, 6) node indices (top triangle, bottom triangle).
+      prism_nodes: (nprism, 6) node indices (top triangle, bottom triangle), each triangle in
+        ascending vertex order.
+      prism_sign: (nprism,) +1 where that order runs counter-clockwise seen from outside, −1
+        where it runs clockwise: the sign that makes :func:`prism_volumes` positive.
       prism_layer: (nprism,) which gap (0 dermis, 1 fat, 2 muscle) each prism fills.
       prism_volume: (nprism,) rest volumes, m³.
       node_mass: (nfree,) lumped masses of the free nodes, kg.
@@ -100,6 +107,7 @@ class Lattice:
     spring_rest: np.ndarray
     spring_k_unit: np.ndarray
     prism_nodes: np.ndarray
+    prism_sign: np.ndarray
     prism_layer: np.ndarray
     prism_volume: np.ndarray
     node_mass: np.ndarray
@@ -123,13 +131,14 @@ class Lattice:
         return int(self.prism_nodes.shape[0])
 
 
-def prism_volumes(x: np.ndarray, prism_nodes: np.ndarray) -> np.ndarray:
-    """(nprism,) volumes of prisms whose top triangle is counter-clockwise seen from outside."""
+def prism_volumes(x: np.ndarray, prism_nodes: np.ndarray, prism_sign: np.ndarray) -> np.ndarray:
+    """(nprism,) volumes of prisms (``prism_sign`` +1 where the top triangle's node order is
+    counter-clockwise seen from outside, −1 where clockwise); negative for an inverted prism."""
     p = x[prism_nodes]  # (nprism, 6, 3)
     t = p[:, PRISM_TETS]  # (nprism, 3, 4, 3)
     e = t[..., 1:, :] - t[..., :1, :]
     # The bottom node lies inward of a CCW top triangle, so each tet's determinant is negative.
-    return -np.linalg.det(e).sum(axis=1) / 6.0
+    return -prism_sign * np.linalg.det(e).sum(axis=1) / 6.0
 
 
 def smoothed_normals(face: FaceMesh, iterations: int = 2) -> np.ndarray:
@@ -229,9 +238,14 @@ def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Latt
     if not 0.0 < f1 < f2 < 1.0:
         raise FacejaxError(f"tissue.layer_fractions: expected 0 < f1 < f2 < 1, got {(f1, f2)}")
     tri = face.faces.astype(np.int64)
+    order = np.argsort(tri, axis=1)
+    # A cyclic shift of a triangle keeps its orientation; the other three orders reverse it.
+    cyclic = (order[:, 1] - order[:, 0]) % 3 == 1
+    tri = np.take_along_axis(tri, order, axis=1)
     gaps = np.arange(NLAYER)
     top = (gaps[:, None, None] * nv + tri[None]).reshape(-1, 3)
     prism_nodes = np.concatenate([top, top + nv], axis=1)
+    prism_sign = np.tile(np.where(cyclic, 1, -1), NLAYER)
     prism_layer = np.repeat(gaps, tri.shape[0])
     depth_frac = np.array([0.0, f1, f2, 1.0])
     normal = smoothed_normals(face)
@@ -240,7 +254,7 @@ def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Latt
     # straight inward extrusion would invert prisms: thin the tissue there until none is inverted.
     for _ in range(_MAX_THINNING):
         rest = _layered_nodes(face.vertices, normal, thickness, depth_frac)
-        volume = prism_volumes(rest, prism_nodes)
+        volume = prism_volumes(rest, prism_nodes, prism_sign)
         bad = volume <= 0.05 * _nominal_volume(rest, prism_nodes)
         if not bad.any():
             break
@@ -286,7 +300,7 @@ def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Latt
     node_depth = ((1.0 - depth_frac[:NLAYER, None]) * thickness[None]).reshape(-1)
     return Lattice(
         nvert=nv, rest=rest, spring_ij=unique.astype(np.int32), spring_rest=spring_rest,
-        spring_k_unit=k_unit, prism_nodes=prism_nodes.astype(np.int32),
+        spring_k_unit=k_unit, prism_nodes=prism_nodes.astype(np.int32), prism_sign=prism_sign,
         prism_layer=prism_layer.astype(np.int32), prism_volume=volume,
         node_mass=node_mass[:bone0], node_vertex=node_vertex.astype(np.int32),
         node_depth=node_depth, bone_normal=normal, thickness=thickness, thinned=thinned,
