@@ -9,8 +9,11 @@ The three gaps between them are the dermis, the subcutaneous fat and the muscle 
 along the prism edges within each node surface, along the vertical edges and along both diagonals
 of every quadrilateral side face. Spring constants are fitted per prism so that the prism's
 small-strain stiffness matches a linear-elastic block of the layer's modulus (a non-negative
-least-squares fit in the spirit of Lloyd, Székely & Harders, IEEE TVCG 2007): the lattice then
-behaves the same at every subdivision level.
+least-squares fit in the spirit of Lloyd, Székely & Harders, IEEE TVCG 2007), which aims at the
+same behaviour at every subdivision level. It gets there only in part: the fit leaves ~17 %
+error per prism, and the mean gravity sag still differs by ~30 % between neighbouring levels
+(level 2 sags ~1.4× level 1, level 1 ~0.65× level 0) while the prisms' width-to-height ratio
+halves with each level.
 """
 
 from __future__ import annotations
