@@ -22,8 +22,8 @@ from facejax.tissue import forces as tf
 
 
 def _prism_volume_local(p: jax.Array) -> jax.Array:
-    """() m³: the volume of one prism from its six nodes ``p`` (6, 3) in counter-clockwise
-    order, as in the lattice (the model's ``prism_sign`` corrects the clockwise ones)."""
+    """() m³: the volume of one prism from its six nodes ``p`` (6, 3) by the lattice's formula,
+    taking their order as counter-clockwise (the caller applies ``prism_sign``)."""
     return tf.prism_volume(p, jnp.arange(6)[None], 1)[0]
 
 
