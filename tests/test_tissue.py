@@ -30,7 +30,7 @@ from facejax.integrate import (
 )
 from facejax.muscles.facial import no_muscles
 from facejax.tissue import forces as tf
-from facejax.tissue.lattice import build_lattice
+from facejax.tissue.lattice import PRISM_TETS, build_lattice
 
 GRAD_RTOL = 1e-4  # finite differences in float64 through iterative solves
 TIGHT = EquilibriumSolver(newton_steps=40, tol=1e-13, cg_rtol=1e-11, cg_max_steps=4000)
@@ -84,8 +84,6 @@ def test_lattice_ignores_the_order_a_triangle_lists_its_vertices():
     np.testing.assert_allclose(b.prism_volume, a.prism_volume, rtol=1e-12)
     assert np.all(a.prism_volume > 0) and set(np.unique(a.prism_sign)) == {-1, 1}
     # The tets are conforming: two prisms that share a side face split it the same way.
-    from facejax.tissue.lattice import PRISM_TETS
-
     diagonals = {}
     for nodes in a.prism_nodes:
         for tet in nodes[PRISM_TETS]:

@@ -29,11 +29,11 @@ from facejax.mesh.facemesh import FaceMesh
 NLAYER = 3  # free node surfaces (epidermis, dermis/fat, fascia); the bone surface is the 4th
 LAYER_NAMES = ("dermis", "fat", "muscle")
 
+_MAX_THINNING = 40
+
 # Prism-local node order: top triangle (0, 1, 2), bottom triangle (3, 4, 5) below it, each in
 # ascending vertex index (so the tetrahedral split below depends only on the vertex numbering,
 # not on how a triangle lists its vertices: a mirrored face gets the mirrored lattice).
-_MAX_THINNING = 40
-
 _PRISM_SPRINGS = np.array(
     [(0, 1), (1, 2), (2, 0), (3, 4), (4, 5), (5, 3),  # in-surface edges, top then bottom
      (0, 3), (1, 4), (2, 5),  # vertical edges
