@@ -55,6 +55,8 @@ class FaceModel(eqx.Module):
     damping_time: jax.Array  # () s; spring damping γ = damping_time · k
     mass_damping: jax.Array  # () 1/s; node drag −mass_damping · m · v
     prism_rest_volume: jax.Array  # (nprism,) m³
+    prism_shear_weights: jax.Array  # (nprism, 3, 6) 1/m; F t₁, F t₂, F n from the six nodes
+    prism_shear_unit: jax.Array  # (nprism, 2, 2) transverse-shear stiffness per unit modulus
     volume_modulus_ratio: jax.Array  # () κ / layer modulus
     node_mass: jax.Array  # (nfree,) kg
     rest: jax.Array  # (nfree, 3) m, rest positions of the free nodes
@@ -83,6 +85,11 @@ class FaceModel(eqx.Module):
     def spring_k(self) -> jax.Array:
         """(nspring,) small-strain stiffness, N/m, from the layer moduli."""
         return self.spring_k_unit @ self.layer_modulus
+
+    def shear_stiffness(self) -> jax.Array:
+        """(nprism, 2, 2) Pa: the transverse-shear stiffness each prism adds to its springs'
+        (see :mod:`facejax.tissue.lattice`), from the layer moduli."""
+        return self.layer_modulus[self.prism_layer][:, None, None] * self.prism_shear_unit
 
 
 class Controls(eqx.Module):
@@ -178,6 +185,7 @@ def build_face_model(face: FaceMesh, params: TissueParams = TissueParams(),
         biphasic_width=f(params.biphasic_width), damping_time=f(params.damping_time),
         mass_damping=f(params.mass_damping),
         prism_sign=i(lat.prism_sign), prism_rest_volume=f(lat.prism_volume),
+        prism_shear_weights=f(lat.prism_shear_weights), prism_shear_unit=f(lat.prism_shear_unit),
         volume_modulus_ratio=f(params.volume_modulus_ratio),
         node_mass=f(lat.node_mass), rest=f(lat.rest[:nfree]), bone_rest=f(lat.rest[nfree:]),
         bone_normal_rest=f(lat.bone_normal), mandible=f(face.mandible), hinge=f(face.hinge),
@@ -289,14 +297,16 @@ def all_nodes(model: FaceModel, x: jax.Array, bone: jax.Array) -> jax.Array:
 
 
 def tissue_energy(model: FaceModel, x: jax.Array, bone: jax.Array) -> jax.Array:
-    """Elastic spring energy + volume-preservation energy of the lattice, J."""
+    """Elastic energy of the lattice (springs, transverse shear, volume preservation), J."""
     xa = all_nodes(model, x, bone)
     e_spring = tf.spring_energy(xa, model.spring_ij, model.spring_rest, model.spring_k(),
                                 model.biphasic_strain, model.biphasic_ratio, model.biphasic_width)
     kappa = model.volume_modulus_ratio * model.layer_modulus[model.prism_layer]
     e_volume = tf.volume_energy(xa, model.prism_nodes, model.prism_sign,
                                 model.prism_rest_volume, kappa)
-    return e_spring + e_volume
+    e_shear = tf.shear_energy(xa, model.prism_nodes, model.prism_shear_weights,
+                              model.prism_rest_volume, model.shear_stiffness())
+    return e_spring + e_volume + e_shear
 
 
 def potential_energy(model: FaceModel, x: jax.Array, controls: Controls) -> jax.Array:
@@ -335,13 +345,17 @@ def conservative_force(model: FaceModel, x: jax.Array, controls: Controls) -> ja
 
 
 def damping_force(model: FaceModel, x: jax.Array, v: jax.Array, controls: Controls) -> jax.Array:
-    """(nfree, 3) N: Kelvin–Voigt damping along the springs plus mass-proportional drag."""
+    """(nfree, 3) N: Kelvin–Voigt damping of the springs and of the prisms' transverse shear
+    (the stiffness-proportional half of Rayleigh damping) plus mass-proportional drag."""
     bone, _ = bone_pose(model, controls)
     xa = all_nodes(model, x, bone)
     va = jnp.concatenate([v, jnp.zeros_like(bone)], axis=0)
     gamma = model.damping_time * model.spring_k()
-    f = tf.spring_damping_force(xa, va, model.spring_ij, gamma, model.nnode)[: model.nfree]
-    return f - model.mass_damping * model.node_mass[:, None] * v
+    f = tf.spring_damping_force(xa, va, model.spring_ij, gamma, model.nnode)
+    f = f + tf.shear_damping_force(xa, va, model.prism_nodes, model.prism_shear_weights,
+                                   model.prism_rest_volume, model.shear_stiffness(),
+                                   model.damping_time, model.nnode)
+    return f[: model.nfree] - model.mass_damping * model.node_mass[:, None] * v
 
 
 def total_force(model: FaceModel, state: FaceState, controls: Controls) -> jax.Array:

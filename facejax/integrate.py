@@ -95,8 +95,8 @@ class ImplicitEuler(eqx.Module):
 def _incremental_potential(x, args, dt):
     """½ ‖x − x̂‖²_M / dt² + Π(x) + D(x): the function backward Euler's step minimises, J.
 
-    D is the Rayleigh damping's dissipation potential over the step, with spring directions
-    frozen at the start of the step so that it is quadratic.
+    D is the Rayleigh damping's dissipation potential over the step, with spring directions and
+    prisms' stretched frames frozen at the start of the step so that it is quadratic.
     """
     model, state, controls = args
     bone, _ = bone_pose(model, controls)
@@ -108,12 +108,16 @@ def _incremental_potential(x, args, dt):
     m = model.node_mass[:, None]
     dx = jnp.concatenate([x - state.x, jnp.zeros_like(bone)])
     de = jnp.sum((dx[j] - dx[i]) * u, axis=1)
+    # The prisms' transverse shear increment, their stretched frames frozen like the springs.
+    f0 = tf.prism_stretched_directions(xa, model.prism_nodes, model.prism_shear_weights)
+    dg = tf.transverse_shear_increment(
+        f0, tf.prism_stretched_directions(dx, model.prism_nodes, model.prism_shear_weights))
+    shear = jnp.sum(model.prism_rest_volume * jnp.einsum("pa,pab,pb->p", dg,
+                                                         model.shear_stiffness(), dg))
     inertia = 0.5 * jnp.sum(m * (x - state.x - dt * state.v) ** 2) / dt**2
-    dissipation = (
-        0.5
-        * (jnp.sum(gamma * de**2) + model.mass_damping * jnp.sum(m * dx[: model.nfree] ** 2))
-        / dt
-    )
+    dissipation = 0.5 * (
+        jnp.sum(gamma * de**2) + model.damping_time * shear
+        + model.mass_damping * jnp.sum(m * dx[: model.nfree] ** 2)) / dt
     return inertia + potential_energy(model, x, controls) + dissipation
 
 

@@ -3,8 +3,9 @@
 The reduced Hessian of :func:`facejax.reduced.reduced_energy` by forward-over-reverse autodiff
 costs r Hessian–vector products of the whole lattice (~250 ms on level 0, r = 84, 2-core CPU).
 Here every energy term's small local Hessian (3×3 per spring, fibre and contact node, 18×18 per
-prism) is formed directly, applied to its nodes' rows of the subspace Jacobian J = ∂x/∂q and
-scattered onto the nodes, and one dense product Jᵀ (K J) finishes it (~80 ms).
+prism for volume and transverse shear) is formed directly, applied to its nodes' rows of the
+subspace Jacobian J = ∂x/∂q and scattered onto the nodes, and one dense product Jᵀ (K J)
+finishes it (~80 ms).
 
 The local energies are the formulas of :func:`facejax.face.potential_energy`'s terms, built from
 the same density functions; ``tests/test_stiffness.py`` checks the assembly against autodiff's
@@ -48,7 +49,8 @@ def _spring_hessians(model: FaceModel, xa: jax.Array) -> jax.Array:
 
 
 def _prism_hessians(model: FaceModel, xa: jax.Array) -> jax.Array:
-    """(nprism, 18, 18) N/m: Hessian of ½ κ V₀ (V/V₀ − 1)² in the prism's node coordinates."""
+    """(nprism, 18, 18) N/m: Hessian of the prism terms, volume preservation ½ κ V₀ (V/V₀ − 1)²
+    and the transverse shear, in the prism's node coordinates."""
     p = xa[model.prism_nodes].reshape(-1, 18)
     sign = model.prism_sign.astype(p.dtype)[:, None]
     hv = (sign * (p @ _volume_third_derivative(p.dtype).reshape(18, -1))).reshape(-1, 18, 18)
@@ -56,8 +58,22 @@ def _prism_hessians(model: FaceModel, xa: jax.Array) -> jax.Array:
     v = jnp.sum(g * p, -1) / 3.0
     v0 = model.prism_rest_volume
     kappa = model.volume_modulus_ratio * model.layer_modulus[model.prism_layer]
-    return ((kappa / v0)[:, None, None] * g[:, :, None] * g[:, None, :]
-            + (kappa * (v / v0 - 1.0))[:, None, None] * hv)
+    volume = ((kappa / v0)[:, None, None] * g[:, :, None] * g[:, None, :]
+              + (kappa * (v / v0 - 1.0))[:, None, None] * hv)
+    return volume + _shear_hessians(model, p)
+
+
+def _shear_hessians(model: FaceModel, p: jax.Array) -> jax.Array:
+    """(nprism, 18, 18) N/m: Hessian of each prism's transverse-shear term, ``p (nprism, 18)``
+    its node coordinates."""
+
+    def energy(q, weights, v0, g):
+        f = weights @ q.reshape(6, 3)  # (3, 3): F t₁, F t₂, F n
+        gamma = jnp.stack([f[0] @ f[2], f[1] @ f[2]])
+        return 0.5 * v0 * gamma @ g @ gamma
+
+    return jax.vmap(jax.hessian(energy))(p, model.prism_shear_weights, model.prism_rest_volume,
+                                         model.shear_stiffness())
 
 
 def _fibre_hessians(model: FaceModel, x: jax.Array, controls: Controls) -> jax.Array:

@@ -16,7 +16,8 @@ from facejax.cli import main
 
 INFO_KEYS = ("surface_vertices", "nodes", "free_nodes", "springs", "elements", "layers",
              "layer_names", "total_mass_kg", "stable_dt_s", "landmarks", "level", "triangles",
-             "thinned_vertices", "spring_fit_error", "tissue_thickness_mm", "face_height_m")
+             "thinned_vertices", "spring_fit_error", "stiffness_error", "tissue_thickness_mm",
+             "face_height_m")
 DEMO_FILES = ("config.json", "summary.json", "landmarks3d.csv", "sag.png", "sag_curve.png",
               "video.mp4", "contact_sheet.png", "gravity.mp4", "gravity_sheet.png",
               "face_final.obj", "face_final.glb",

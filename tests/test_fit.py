@@ -31,7 +31,8 @@ def _load(model, scale):
 
 def _patch_basis(model, extra=6):
     """A basis spanning the exact equilibria of two loads, plus random directions."""
-    tight = EquilibriumSolver(newton_steps=40, tol=1e-12, cg_rtol=1e-10, cg_max_steps=2000)
+    # 100 updates: the two-level solve of the large push backtracks through ~60.
+    tight = EquilibriumSolver(newton_steps=100, tol=1e-12, cg_rtol=1e-10, cg_max_steps=2000)
     origin = equilibrium(model, Controls.zeros(model), solver=tight).x
     cols = []
     for s in (1.0, 2.0):

@@ -62,6 +62,9 @@ def test_lattice_counts_and_mass(patch_face):
                                1100.0 * (lat.prism_volume.sum() - lumped_on_bone), rtol=1e-12)
     assert np.all(lat.spring_rest > 0) and np.all(lat.spring_k_unit >= 0)
     assert lat.fit_error < 0.5
+    # The shear term's stiffness is positive semidefinite and closes part of the springs' gap.
+    assert np.linalg.eigvalsh(lat.prism_shear_unit).min() > -1e-12
+    assert lat.stiffness_error < lat.fit_error
 
 
 def test_lattice_ignores_the_order_a_triangle_lists_its_vertices():
@@ -168,7 +171,8 @@ def _point_spring(k=50.0, mass=1e-3, length=0.01) -> FaceModel:
         layer_modulus=jnp.array([1.0, 1.0, 1.0]), biphasic_strain=jnp.array(10.0, f64),
         biphasic_ratio=jnp.array(1.0, f64), biphasic_width=jnp.array(0.02, f64),
         damping_time=jnp.array(0.0, f64), mass_damping=jnp.array(0.0, f64),
-        prism_rest_volume=jnp.zeros((0,)), volume_modulus_ratio=jnp.array(0.0, f64),
+        prism_rest_volume=jnp.zeros((0,)), prism_shear_weights=jnp.zeros((0, 3, 6)),
+        prism_shear_unit=jnp.zeros((0, 2, 2)), volume_modulus_ratio=jnp.array(0.0, f64),
         node_mass=jnp.array([mass]), rest=jnp.array([[length, 0.0, 0.0]]),
         bone_rest=jnp.zeros((1, 3)), bone_normal_rest=jnp.array([[1.0, 0.0, 0.0]]),
         mandible=jnp.zeros((1,)), hinge=jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]),
@@ -341,19 +345,84 @@ def test_check_grads_through_equilibrium(model):
                 rtol=GRAD_RTOL, eps=1e-6)
 
 
-def test_peak_gravity_sag_agrees_across_levels():
-    """The bundled face's peak equilibrium sag agrees within 10 % at Loop levels 0 and 1.
-
-    (The mean sag over the shared vertices still differs by ~30 % between these two levels: the
-    coarse level's flat prisms; see the tissue issue's note.)
-    """
+def test_gravity_sag_agrees_across_levels():
+    """The bundled face's equilibrium sag under gravity agrees within 10 % at Loop levels 0
+    and 1: the mean over the vertices the levels share, and the peak."""
     from facejax.mesh import generic_face
 
-    peaks = []
+    sags = []
     for level in (0, 1):
         m = build_face_model(generic_face(level), dtype=np.float64)
         eq = equilibrium(m, Controls.zeros(m))
-        skin = np.asarray(eq.x[: m.nvert] - m.rest[: m.nvert])
-        peaks.append(np.linalg.norm(skin, axis=1).max())
-    assert peaks[0] > 1e-5  # a real sag: a fraction of a millimetre
-    assert abs(peaks[1] - peaks[0]) / peaks[0] < 0.10
+        sags.append(np.linalg.norm(np.asarray(eq.x[: m.nvert] - m.rest[: m.nvert]), axis=1))
+    coarse, fine = sags[0], sags[1][: sags[0].size]  # Loop keeps the coarse vertices first
+    assert coarse.max() > 1e-5  # a real sag: a fraction of a millimetre
+    assert abs(fine.mean() / coarse.mean() - 1.0) < 0.10
+    assert abs(sags[1].max() / coarse.max() - 1.0) < 0.10
+
+
+def _slab(thickness: float, edge: float = 0.007, size: float = 0.1):
+    """A flat, irregularly triangulated square of skin in the xy plane (normal +z) with uniform
+    tissue ``thickness`` over bone, m."""
+    from scipy.spatial import Delaunay
+
+    from facejax.mesh.facemesh import FaceMesh
+
+    grid = np.arange(-size / 2, size / 2 + 1e-9, edge)
+    pts = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2)
+    inner = np.all(np.abs(pts) < size / 2 - 1e-9, axis=1)
+    pts[inner] += np.random.default_rng(0).uniform(-0.3 * edge, 0.3 * edge, (inner.sum(), 2))
+    tri = Delaunay(pts).simplices
+    v = np.c_[pts, np.zeros(len(pts))]
+    area = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])[:, 2]
+    tri = np.where((area < 0)[:, None], tri[:, ::-1], tri)[np.abs(area) > 0.05 * edge**2]
+    nv = len(v)
+    return FaceMesh(vertices=v, faces=tri, uv=np.zeros((nv, 2)), landmarks={},
+                    thickness=np.full(nv, thickness), mandible=np.zeros(nv),
+                    hinge=np.array([[0.05, 0.0, -0.05], [-0.05, 0.0, -0.05]]),
+                    langer=np.tile([1.0, 0.0, 0.0], (nv, 1)), texture=np.zeros((2, 2, 3), np.uint8),
+                    name="slab")
+
+
+def test_layered_slab_sags_as_analytic_simple_shear():
+    """A slab of the three tissue layers on fixed bone, loaded by gravity along its surface, is
+    in simple shear: the stress at depth s is τ = ρ g s, so the surface moves by
+    u = Σ_layers ∫ ρ g s / G ds with G = E / (2 (1 + ν)), ν = 1/4. The lattice matches it at two
+    Loop levels, whose prisms are flat (edge 7 mm over 1.25–2 mm layers) and then near-cubic."""
+    from facejax.mesh import loop_subdivide
+    from facejax.tissue.lattice import TissueParams
+
+    thickness = 0.005
+    params = TissueParams(langer_anisotropy=0.0)
+    depth = np.array([0.0, *params.layer_fractions, 1.0]) * thickness
+    shear = 0.4 * np.asarray(params.layer_modulus)
+    analytic = sum(params.density * 9.81 * (depth[k + 1] ** 2 - depth[k] ** 2) / (2 * shear[k])
+                   for k in range(3))
+    face = _slab(thickness)
+    for _ in range(2):
+        m = build_face_model(face, params, dtype=np.float64, with_muscles=False)
+        eq = equilibrium(m, Controls.zeros(m))
+        centre = np.linalg.norm(face.vertices[:, :2], axis=1) < 0.015  # away from the free edges
+        sag = -np.asarray(eq.x[: m.nvert, 1] - m.rest[: m.nvert, 1])[centre].mean()
+        assert sag == pytest.approx(analytic, rel=0.03)
+        face = loop_subdivide(face)
+
+
+def test_shear_term_is_rotation_invariant_and_dissipative(model):
+    """The transverse-shear energy vanishes under a rigid motion of the lattice; its viscous
+    force vanishes for a rigid velocity and never does positive work."""
+    from scipy.spatial.transform import Rotation
+
+    xa = jnp.concatenate([model.rest, model.bone_rest])
+    args = (model.prism_nodes, model.prism_shear_weights, model.prism_rest_volume,
+            model.shear_stiffness())
+    rot = jnp.asarray(Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix())
+    moved = xa @ rot.T + jnp.array([0.01, -0.02, 0.005])
+    assert float(tf.shear_energy(xa + 1e-4, *args)) < 1e-20
+    assert float(tf.shear_energy(moved, *args)) < 1e-20
+    spin = jnp.cross(jnp.array([0.0, 2.0, -1.0]), xa) + jnp.array([0.1, 0.0, 0.3])  # rigid, m/s
+    f = tf.shear_damping_force(xa, spin, *args, model.damping_time, model.nnode)
+    assert float(jnp.abs(f).max()) < 1e-12
+    v = jnp.asarray(np.random.default_rng(4).standard_normal(xa.shape))
+    f = tf.shear_damping_force(xa, v, *args, model.damping_time, model.nnode)
+    assert float(jnp.sum(f * v)) < 0.0

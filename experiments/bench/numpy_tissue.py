@@ -10,6 +10,9 @@ The same semi-implicit Euler step as ``facejax.integrate.ExplicitEuler`` on a
   sum over the three tets of ``lattice.PRISM_TETS`` of ``−s det(e₁, e₂, e₃)/6`` (s: the prism's
   orientation sign, ``FaceModel.prism_sign``), whose gradient is a cross product of two edges
   per node;
+- the prisms' transverse shear and its viscosity: stretched frame ``f_k = Σ_b w_kb p_b``
+  (k = t₁, t₂, n), shear ``γ_a = f_a · f_n``, stress ``σ = G (γ + τ γ̇)``, nodal force
+  ``−V₀ Σ_a σ_a (w_ab f_n + w_nb f_a)``;
 - the skull-contact penalty ``½ k softplus_{w}(margin − gap)²`` with ``w = margin/4``;
 - gravity and the external load, then ``v += dt F/m``, ``x += dt v`` and the projection out of
   the skull.
@@ -65,6 +68,9 @@ class NumpyTissue:
         self.kappa = (a(model.volume_modulus_ratio) * a(model.layer_modulus)[a(model.prism_layer)]
                       ).astype(self.dtype)
         self.kappa_over_v0 = (self.kappa / self.v0).astype(self.dtype)
+        self.shear_weights = a(model.prism_shear_weights)  # (nprism, 3, 6)
+        self.shear_g = np.asarray(model.shear_stiffness())  # (nprism, 2, 2) Pa
+        self.damping_time = self.dtype.type(a(model.damping_time))
         self.node_vertex = a(model.node_vertex).astype(np.intp)
         self.bone_rest = a(model.bone_rest)
         self.bone_normal_rest = a(model.bone_normal_rest)
@@ -162,6 +168,17 @@ class NumpyTissue:
         # F = −dE/dV · dV/dp = −κ (V/V₀ − 1) · (−s grad / 6) = s κ (V/V₀ − 1) grad / 6
         coef = self.sign * (self.kappa_over_v0 * (self.sign * vol6 / 6) - self.kappa)
         fp = (coef / 6)[:, None, None] * grad
+        # transverse shear + its viscosity: σ = G (γ + τ γ̇), −V₀ Σ_a σ_a ∂γ_a/∂p
+        w = self.shear_weights
+        f = np.matmul(w, p)  # (nprism, 3, 3): rows f_t1, f_t2, f_n
+        fd = np.matmul(w, np.take(va, self.prism_flat, axis=0).reshape(-1, 6, 3))
+        gam = np.einsum("pai,pi->pa", f[:, :2], f[:, 2])
+        rate = (np.einsum("pai,pi->pa", fd[:, :2], f[:, 2])
+                + np.einsum("pai,pi->pa", f[:, :2], fd[:, 2]))
+        strain = (gam + self.damping_time * rate)[:, :, None]
+        sig = self.v0[:, None] * np.matmul(self.shear_g, strain)[:, :, 0]
+        fp -= np.matmul(w[:, :2].transpose(0, 2, 1), sig[:, :, None] * f[:, 2, None, :])
+        fp -= w[:, 2, :, None] * np.einsum("pa,pai->pi", sig, f[:, :2])[:, None, :]
         if self.scatter == "sparse":
             force += self._prism_matrix @ fp.reshape(-1, 3)
         else:

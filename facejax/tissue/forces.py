@@ -71,6 +71,48 @@ def volume_energy(x, prism_nodes, prism_sign, prism_rest_volume, prism_kappa):
     return jnp.sum(0.5 * prism_kappa * prism_rest_volume * ratio**2)
 
 
+def prism_stretched_directions(x, prism_nodes, shear_weights):
+    """(3, nprism, 3) F t₁, F t₂, F n: each prism's rest frame carried by its deformation
+    gradient (``shear_weights (nprism, 3, 6)`` 1/m, see ``Lattice.prism_shear_weights``)."""
+    p = [x[prism_nodes[:, b]] for b in range(6)]
+    return jnp.stack([sum(p[b] * shear_weights[:, k, b, None] for b in range(6))
+                      for k in range(3)])
+
+
+def transverse_shear(f):
+    """(nprism, 2) engineering shear strains γ_a = (F t_a)·(F n) from the stretched frame
+    ``f (3, nprism, 3)``: zero at rest and unchanged by rotations."""
+    return jnp.stack([jnp.sum(f[0] * f[2], -1), jnp.sum(f[1] * f[2], -1)], axis=-1)
+
+
+def transverse_shear_increment(f, df):
+    """(nprism, 2) the change of γ to first order in the frame's change ``df (3, nprism, 3)``."""
+    return jnp.stack([jnp.sum(df[a] * f[2] + f[a] * df[2], -1) for a in range(2)], axis=-1)
+
+
+def shear_energy(x, prism_nodes, shear_weights, rest_volume, shear_stiffness):
+    """Σ ½ V₀ γᵀ G γ over prisms: the transverse shear the springs under-represent, with
+    ``shear_stiffness (nprism, 2, 2)`` Pa. J."""
+    gamma = transverse_shear(prism_stretched_directions(x, prism_nodes, shear_weights))
+    return 0.5 * jnp.sum(rest_volume * jnp.einsum("pa,pab,pb->p", gamma, shear_stiffness, gamma))
+
+
+def shear_damping_force(x, v, prism_nodes, shear_weights, rest_volume, shear_stiffness,
+                        damping_time, nnode):
+    """(nnode, 3) N: Kelvin–Voigt viscosity of the transverse-shear term, stress τ G γ̇
+    (γ̇ is zero for rigid motion) times −V₀ ∂γ/∂x."""
+    f = prism_stretched_directions(x, prism_nodes, shear_weights)
+    rate = transverse_shear_increment(f, prism_stretched_directions(v, prism_nodes,
+                                                                    shear_weights))
+    stress = damping_time * rest_volume[:, None] * jnp.einsum("pab,pb->pa", shear_stiffness, rate)
+    # ∂γ_a/∂x_b = w_ab F n + w_nb F t_a
+    pull_t = stress[:, :, None] * f[2][:, None, :]  # (nprism, 2, 3) on F t_a
+    pull_n = stress[:, 0, None] * f[0] + stress[:, 1, None] * f[1]  # (nprism, 3) on F n
+    nodal = -(jnp.einsum("pab,pai->pbi", shear_weights[:, :2], pull_t)
+              + shear_weights[:, 2, :, None] * pull_n[:, None, :])  # (nprism, 6, 3)
+    return jax.ops.segment_sum(nodal.reshape(-1, 3), prism_nodes.reshape(-1), nnode)
+
+
 def skull_contact_gap(x_free, bone_point, bone_normal, node_vertex):
     """(nfree,) signed height of each free node above the bone plane of its column, m."""
     return jnp.sum((x_free - bone_point[node_vertex]) * bone_normal[node_vertex], axis=1)

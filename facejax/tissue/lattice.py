@@ -1,7 +1,8 @@
 """Host-side build of the multilayer prism lattice under a facial surface (numpy, never traced).
 
 After Lee, Terzopoulos & Waters (SIGGRAPH 1995): each surface triangle is extruded inward along
-the vertex normals into a stack of triangular prisms. Node surfaces, outermost first:
+the bone normals (smoothed over a fixed physical width, so every level extrudes the same way) into a
+stack of triangular prisms. Node surfaces, outermost first:
 
   0 epidermis (the surface vertices) · 1 dermis / fat boundary · 2 fascia (muscle layer) · 3 bone
 
@@ -9,11 +10,18 @@ The three gaps between them are the dermis, the subcutaneous fat and the muscle 
 along the prism edges within each node surface, along the vertical edges and along both diagonals
 of every quadrilateral side face. Spring constants are fitted per prism so that the prism's
 small-strain stiffness matches a linear-elastic block of the layer's modulus (a non-negative
-least-squares fit in the spirit of Lloyd, Székely & Harders, IEEE TVCG 2007), which aims at the
-same behaviour at every subdivision level. It gets there only in part: the fit leaves ~17 %
-error per prism, and the mean gravity sag still differs by ~30 % between neighbouring levels
-(level 2 sags ~1.4× level 1, level 1 ~0.65× level 0) while the prisms' width-to-height ratio
-halves with each level.
+least-squares fit in the spirit of Lloyd, Székely & Harders, IEEE TVCG 2007).
+
+Fifteen springs cannot give a flat or a tall prism its shear stiffness across the layers: the side
+diagonals of a flat prism lie almost in the surface, those of a tall one almost along the column,
+and either way they load the transverse shear (surface against bone) only weakly. The fit leaves
+~0.6 of that stiffness at Loop level 0 (flat prisms) and again at level 2 (tall ones), ~0.85 at
+level 1, so the gravity sag changed by 30–50 % from level to level. Each prism therefore also
+carries a transverse-shear term: the shear strains γ_a = (F t_a)·(F n) between its surface
+directions t_a and its column direction n, with the stiffness the fitted springs miss. It is
+rotation invariant and convex in simple shear, and it leaves the springs' in-surface and normal
+stiffness (within ~10 % of the target) alone. With it, the sag of a layered slab under gravity
+matches the analytic simple-shear solution at every resolution (``tests/test_tissue.py``).
 """
 
 from __future__ import annotations
@@ -95,13 +103,20 @@ class Lattice:
         where it runs clockwise: the sign that makes :func:`prism_volumes` positive.
       prism_layer: (nprism,) which gap (0 dermis, 1 fat, 2 muscle) each prism fills.
       prism_volume: (nprism,) rest volumes, m³.
+      prism_shear_weights: (nprism, 3, 6) 1/m: F d = Σ_b w_b x_b for the prism's rest
+        directions d = t₁, t₂ (in the surface) and n (along the column), F its least-squares
+        deformation gradient (exact for an affine motion of the six nodes).
+      prism_shear_unit: (nprism, 2, 2) transverse-shear stiffness per unit layer modulus that
+        the springs miss (positive semidefinite).
       node_mass: (nfree,) lumped masses of the free nodes, kg.
       node_vertex: (nfree,) surface vertex of each free node's column.
       node_depth: (nfree,) rest distance of each free node above the bone, m.
       bone_normal: (nvert, 3) outward unit normals of the bone surface.
       thickness: (nvert,) tissue thickness used, m (the face's, thinned where it had to be).
       thinned: how many vertices had their tissue thinned to keep prisms upright.
-      fit_error: relative Frobenius error of the spring-stiffness fit, mean over prisms.
+      fit_error: relative Frobenius error of the springs' stiffness against the target block,
+        mean over prisms.
+      stiffness_error: the same with the transverse-shear term added (what the lattice has).
     """
 
     nvert: int
@@ -113,6 +128,8 @@ class Lattice:
     prism_sign: np.ndarray
     prism_layer: np.ndarray
     prism_volume: np.ndarray
+    prism_shear_weights: np.ndarray
+    prism_shear_unit: np.ndarray
     node_mass: np.ndarray
     node_vertex: np.ndarray
     node_depth: np.ndarray
@@ -120,6 +137,7 @@ class Lattice:
     thickness: np.ndarray
     thinned: int
     fit_error: float
+    stiffness_error: float
 
     @property
     def nfree(self) -> int:
@@ -142,22 +160,6 @@ def prism_volumes(x: np.ndarray, prism_nodes: np.ndarray, prism_sign: np.ndarray
     e = t[..., 1:, :] - t[..., :1, :]
     # The bottom node lies inward of a CCW top triangle, so each tet's determinant is negative.
     return -prism_sign * np.linalg.det(e).sum(axis=1) / 6.0
-
-
-def smoothed_normals(face: FaceMesh, iterations: int = 2) -> np.ndarray:
-    """(nvert, 3) vertex normals averaged over one-ring neighbours ``iterations`` times.
-
-    Extruding along smoothed normals keeps tissue columns from crossing at creases.
-    """
-    n = face.vertex_normals()
-    f = face.faces
-    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
-    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
-    for _ in range(iterations):
-        acc = n.copy()
-        np.add.at(acc, rows, n[cols])
-        n = acc / np.linalg.norm(acc, axis=1, keepdims=True)
-    return n
 
 
 def vertex_coloring(faces: np.ndarray, nvert: int) -> np.ndarray:
@@ -209,23 +211,65 @@ def _spring_voigt(d: np.ndarray) -> np.ndarray:
     return np.stack([x * x, y * y, z * z, y * z, x * z, x * y], axis=-1)
 
 
-def _fit_prism_springs(p: np.ndarray, volume: np.ndarray) -> tuple[np.ndarray, float]:
-    """Non-negative spring constants (nprism, 15) per unit modulus matching V·C for each prism."""
+def _fit_prism_springs(p: np.ndarray, volume: np.ndarray):
+    """Spring constants per unit modulus for each prism ``p (nprism, 6, 3)`` and what they miss.
+
+    Returns ``k (nprism, 15)`` ≥ 0 minimising ‖Σ_s k_s L_s² m_s m_sᵀ − V C‖ (the springs'
+    uniform-strain stiffness against a ν = 1/4 block of unit modulus), the prisms' transverse-
+    shear frames and weights (:func:`_shear_weights`), the transverse-shear stiffness the springs
+    miss ``(nprism, 2, 2)``, and the relative stiffness errors without and with it.
+    """
     d = p[:, _PRISM_SPRINGS[:, 1]] - p[:, _PRISM_SPRINGS[:, 0]]  # (nprism, 15, 3)
     length = np.linalg.norm(d, axis=-1)
-    m = _spring_voigt(d / length[..., None])
+    u = d / length[..., None]
+    m = _spring_voigt(u)
+    outer = length[..., None, None] ** 2 * m[..., :, None] * m[..., None, :]  # (nprism, 15, 6, 6)
     # Column s of the design matrix: the 21 upper-triangle entries of L_s² m_s m_sᵀ.
     iu = np.triu_indices(6)
-    design = (length[..., None, None] ** 2 * m[..., :, None] * m[..., None, :])[:, :, iu[0], iu[1]]
-    design = np.transpose(design, (0, 2, 1))  # (nprism, 21, 15)
-    target = _isotropic_voigt()[iu]
+    design = np.transpose(outer[:, :, iu[0], iu[1]], (0, 2, 1))  # (nprism, 21, 15)
+    target = _isotropic_voigt()
     k = np.empty((p.shape[0], _PRISM_SPRINGS.shape[0]))
-    err = np.empty(p.shape[0])
     for n in range(p.shape[0]):
         scale = length[n].mean() ** 2
-        k[n], res = nnls(design[n] / scale, volume[n] * target / scale)
-        err[n] = res * scale / (volume[n] * np.linalg.norm(target))
-    return k, float(err.mean())
+        k[n] = nnls(design[n] / scale, volume[n] * target[iu] / scale)[0]
+    springs = np.einsum("ps,psij->pij", k, outer) / volume[:, None, None]
+
+    frame, weights = _shear_weights(p)
+    # A spring along u stretches by γ (u·t_a)(u·n) under the shear γ_a: its stiffness block.
+    dn = np.einsum("psi,pi->ps", u, frame[:, 2])
+    lever = np.einsum("psi,pai->psa", u, frame[:, :2]) * dn[..., None]  # (nprism, 15, 2)
+    block = np.einsum("ps,psa,psb->pab", k * length**2, lever, lever) / volume[:, None, None]
+    w, vec = np.linalg.eigh(target[3, 3] * np.eye(2) - block)  # μ per unit modulus
+    shear = np.einsum("pik,pk,pjk->pij", vec, np.clip(w, 0.0, None), vec)
+    # The same term as a Voigt stiffness, for the error figure: γ_a = 2 tᵀ ε n = g_a · e.
+    t, nn = frame[:, :2], frame[:, None, 2]
+    g = np.concatenate([2 * t * nn, (t[..., [1, 0, 0]] * nn[..., [2, 2, 1]]
+                                     + t[..., [2, 2, 1]] * nn[..., [1, 0, 0]])], axis=-1)
+    added = np.einsum("pai,pab,pbj->pij", g, shear, g)
+    norm = np.linalg.norm(target[iu])
+
+    def error(c):
+        return float(np.mean(np.linalg.norm((c - target)[:, iu[0], iu[1]], axis=1)) / norm)
+
+    return k, weights, shear, error(springs), error(springs + added)
+
+
+def _shear_weights(p: np.ndarray):
+    """Each prism's rest frame ``(nprism, 3, 3)`` (rows t₁, t₂ in the surface, n along the
+    column, outward) and weights ``(nprism, 3, 6)`` with F d_k = Σ_b w_kb x_b, where
+    F = Σ_b x_b ⊗ g_b is the least-squares deformation gradient of nodes x relative to ``p``."""
+    c = p - p.mean(axis=1, keepdims=True)
+    g = np.einsum("pai,pij->paj", c, np.linalg.inv(np.einsum("pai,paj->pij", c, c)))
+    top, bottom = p[:, :3], p[:, 3:]
+    mid = 0.5 * (top + bottom)
+    normal = np.cross(mid[:, 1] - mid[:, 0], mid[:, 2] - mid[:, 0])
+    normal *= np.sign(np.einsum("pi,pi->p", normal, (top - bottom).sum(axis=1)))[:, None]
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    t1 = mid[:, 1] - mid[:, 0]
+    t1 -= np.einsum("pi,pi->p", t1, normal)[:, None] * normal
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    frame = np.stack([t1, np.cross(normal, t1), normal], axis=1)
+    return frame, np.einsum("pbj,pkj->pkb", g, frame)
 
 
 def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Lattice:
@@ -251,10 +295,10 @@ def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Latt
     prism_sign = np.tile(np.where(cyclic, 1, -1), NLAYER)
     prism_layer = np.repeat(gaps, tri.shape[0])
     depth_frac = np.array([0.0, f1, f2, 1.0])
-    normal = smoothed_normals(face)
+    normal = face.bone_normals
     thickness = face.thickness.astype(np.float64).copy()
-    # Where the surface curves more tightly than the tissue is thick (the nasal dorsum, the alae),
-    # straight inward extrusion would invert prisms: thin the tissue there until none is inverted.
+    # Where the surface curves more tightly than the smoothed normals follow (spikes, folds of an
+    # imported mesh), inward extrusion would invert prisms: thin the tissue there until none is.
     for _ in range(_MAX_THINNING):
         rest = _layered_nodes(face.vertices, normal, thickness, depth_frac)
         volume = prism_volumes(rest, prism_nodes, prism_sign)
@@ -269,7 +313,8 @@ def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Latt
             "with thinned tissue; the mesh folds there (check for self-intersection or spikes)")
     thinned = int(np.sum(thickness < face.thickness - 1e-12))
 
-    k_local, fit_error = _fit_prism_springs(rest[prism_nodes], volume)
+    k_local, shear_weights, shear_unit, fit_error, stiffness_error = _fit_prism_springs(
+        rest[prism_nodes], volume)
 
     # Merge the prisms' local springs into unique global springs, summing each gap's share.
     ij = prism_nodes[:, _PRISM_SPRINGS]  # (nprism, 15, 2)
@@ -305,7 +350,8 @@ def build_lattice(face: FaceMesh, params: TissueParams = TissueParams()) -> Latt
         nvert=nv, rest=rest, spring_ij=unique.astype(np.int32), spring_rest=spring_rest,
         spring_k_unit=k_unit, prism_nodes=prism_nodes.astype(np.int32), prism_sign=prism_sign,
         prism_layer=prism_layer.astype(np.int32), prism_volume=volume,
+        prism_shear_weights=shear_weights, prism_shear_unit=shear_unit,
         node_mass=node_mass[:bone0], node_vertex=node_vertex.astype(np.int32),
         node_depth=node_depth, bone_normal=normal, thickness=thickness, thinned=thinned,
-        fit_error=fit_error,
+        fit_error=fit_error, stiffness_error=stiffness_error,
     )
