@@ -302,10 +302,10 @@ def tissue_energy(model: FaceModel, x: jax.Array, bone: jax.Array) -> jax.Array:
     e_spring = tf.spring_energy(xa, model.spring_ij, model.spring_rest, model.spring_k(),
                                 model.biphasic_strain, model.biphasic_ratio, model.biphasic_width)
     kappa = model.volume_modulus_ratio * model.layer_modulus[model.prism_layer]
-    e_volume = tf.volume_energy(xa, model.prism_nodes, model.prism_sign,
-                                model.prism_rest_volume, kappa)
-    e_shear = tf.shear_energy(xa, model.prism_nodes, model.prism_shear_weights,
-                              model.prism_rest_volume, model.shear_stiffness())
+    corners = tf.prism_corners(xa, model.prism_nodes)
+    e_volume = tf.volume_energy(corners, model.prism_sign, model.prism_rest_volume, kappa)
+    e_shear = tf.shear_energy(corners, model.prism_shear_weights, model.prism_rest_volume,
+                              model.shear_stiffness())
     return e_spring + e_volume + e_shear
 
 
@@ -352,9 +352,10 @@ def damping_force(model: FaceModel, x: jax.Array, v: jax.Array, controls: Contro
     va = jnp.concatenate([v, jnp.zeros_like(bone)], axis=0)
     gamma = model.damping_time * model.spring_k()
     f = tf.spring_damping_force(xa, va, model.spring_ij, gamma, model.nnode)
-    f = f + tf.shear_damping_force(xa, va, model.prism_nodes, model.prism_shear_weights,
-                                   model.prism_rest_volume, model.shear_stiffness(),
-                                   model.damping_time, model.nnode)
+    f = f + tf.shear_damping_force(tf.prism_corners(xa, model.prism_nodes),
+                                   tf.prism_corners(va, model.prism_nodes), model.prism_nodes,
+                                   model.prism_shear_weights, model.prism_rest_volume,
+                                   model.shear_stiffness(), model.damping_time, model.nnode)
     return f[: model.nfree] - model.mass_damping * model.node_mass[:, None] * v
 
 

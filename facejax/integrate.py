@@ -109,11 +109,13 @@ def _incremental_potential(x, args, dt):
     dx = jnp.concatenate([x - state.x, jnp.zeros_like(bone)])
     de = jnp.sum((dx[j] - dx[i]) * u, axis=1)
     # The prisms' transverse shear increment, their stretched frames frozen like the springs.
-    f0 = tf.prism_stretched_directions(xa, model.prism_nodes, model.prism_shear_weights)
+    w = model.prism_shear_weights
     dg = tf.transverse_shear_increment(
-        f0, tf.prism_stretched_directions(dx, model.prism_nodes, model.prism_shear_weights))
-    shear = jnp.sum(model.prism_rest_volume * jnp.einsum("pa,pab,pb->p", dg,
-                                                         model.shear_stiffness(), dg))
+        tf.stretched_frame(tf.prism_corners(xa, model.prism_nodes), w),
+        tf.stretched_frame(tf.prism_corners(dx, model.prism_nodes), w))
+    g = model.shear_stiffness()
+    shear = jnp.sum(model.prism_rest_volume * (g[:, 0, 0] * dg[0] ** 2 + 2.0 * g[:, 0, 1] * dg[0]
+                                               * dg[1] + g[:, 1, 1] * dg[1] ** 2))
     inertia = 0.5 * jnp.sum(m * (x - state.x - dt * state.v) ** 2) / dt**2
     dissipation = 0.5 * (
         jnp.sum(gamma * de**2) + model.damping_time * shear

@@ -25,7 +25,7 @@ from facejax.tissue import forces as tf
 def _prism_volume_local(p: jax.Array) -> jax.Array:
     """() m³: the volume of one prism from its six nodes ``p`` (6, 3) by the lattice's formula,
     taking their order as counter-clockwise (the caller applies ``prism_sign``)."""
-    return tf.prism_volume(p, jnp.arange(6)[None], 1)[0]
+    return tf.prism_volume(tuple(p[k][None] for k in range(6)), 1)[0]
 
 
 def _volume_third_derivative(dtype) -> jax.Array:

@@ -414,15 +414,23 @@ def test_shear_term_is_rotation_invariant_and_dissipative(model):
     from scipy.spatial.transform import Rotation
 
     xa = jnp.concatenate([model.rest, model.bone_rest])
-    args = (model.prism_nodes, model.prism_shear_weights, model.prism_rest_volume,
-            model.shear_stiffness())
+    nodes = model.prism_nodes
+    args = (model.prism_shear_weights, model.prism_rest_volume, model.shear_stiffness())
     rot = jnp.asarray(Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix())
     moved = xa @ rot.T + jnp.array([0.01, -0.02, 0.005])
-    assert float(tf.shear_energy(xa + 1e-4, *args)) < 1e-20
-    assert float(tf.shear_energy(moved, *args)) < 1e-20
+    assert float(tf.shear_energy(tf.prism_corners(xa + 1e-4, nodes), *args)) < 1e-20
+    assert float(tf.shear_energy(tf.prism_corners(moved, nodes), *args)) < 1e-20
+
+    def damping(v):
+        return tf.shear_damping_force(tf.prism_corners(xa, nodes), tf.prism_corners(v, nodes),
+                                      nodes, *args, model.damping_time, model.nnode)
+
     spin = jnp.cross(jnp.array([0.0, 2.0, -1.0]), xa) + jnp.array([0.1, 0.0, 0.3])  # rigid, m/s
-    f = tf.shear_damping_force(xa, spin, *args, model.damping_time, model.nnode)
-    assert float(jnp.abs(f).max()) < 1e-12
+    assert float(jnp.abs(damping(spin)).max()) < 1e-12
     v = jnp.asarray(np.random.default_rng(4).standard_normal(xa.shape))
-    f = tf.shear_damping_force(xa, v, *args, model.damping_time, model.nnode)
-    assert float(jnp.sum(f * v)) < 0.0
+    f = damping(v)
+    # Linear in v and derived from the dissipation R = ½ vᵀ C v: f = −∂R/∂v.
+    dissipation = 0.5 * jnp.sum(-damping(v) * v)
+    np.testing.assert_allclose(-jax.grad(lambda u: 0.5 * jnp.sum(-damping(u) * u))(v), f,
+                               rtol=1e-9, atol=1e-12 * float(jnp.abs(f).max()))
+    assert float(dissipation) > 0.0

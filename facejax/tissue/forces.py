@@ -53,11 +53,19 @@ def spring_damping_force(x, v, spring_ij, spring_gamma, nnode):
     return (jax.ops.segment_sum(f, i, nnode) - jax.ops.segment_sum(f, j, nnode))
 
 
-def prism_volume(x, prism_nodes, prism_sign):
+def prism_corners(x, prism_nodes):
+    """The six node positions of each prism: a tuple of six (nprism, 3) arrays.
+
+    Static unrolled gathers (a gather over the small corner axis is far slower on XLA:CPU);
+    every prism term takes the same tuple, so one energy gathers, and scatters, once.
+    """
+    return tuple(x[prism_nodes[:, k]] for k in range(6))
+
+
+def prism_volume(corners, prism_sign):
     """(nprism,) current volumes of prisms split into the tetrahedra of lattice.PRISM_TETS, m³
     (``prism_sign`` (nprism,): each node order's orientation, see ``Lattice.prism_sign``)."""
-    # Static unrolled indexing: a gather over the small tet axis is far slower on XLA:CPU.
-    p = [x[prism_nodes[:, k]] for k in range(6)]
+    p = corners
     total = 0.0
     for a, b, c, d in PRISM_TETS.tolist():
         e1, e2, e3 = p[b] - p[a], p[c] - p[a], p[d] - p[a]
@@ -65,52 +73,59 @@ def prism_volume(x, prism_nodes, prism_sign):
     return -prism_sign * total / 6.0
 
 
-def volume_energy(x, prism_nodes, prism_sign, prism_rest_volume, prism_kappa):
+def volume_energy(corners, prism_sign, prism_rest_volume, prism_kappa):
     """Volume preservation: Σ ½ κ V₀ (V / V₀ − 1)² over prisms (Lee et al. 1995). Joules."""
-    ratio = prism_volume(x, prism_nodes, prism_sign) / prism_rest_volume - 1.0
+    ratio = prism_volume(corners, prism_sign) / prism_rest_volume - 1.0
     return jnp.sum(0.5 * prism_kappa * prism_rest_volume * ratio**2)
 
 
-def prism_stretched_directions(x, prism_nodes, shear_weights):
-    """(3, nprism, 3) F t₁, F t₂, F n: each prism's rest frame carried by its deformation
+def stretched_frame(corners, shear_weights):
+    """(F t₁, F t₂, F n), each (nprism, 3): each prism's rest frame carried by its deformation
     gradient (``shear_weights (nprism, 3, 6)`` 1/m, see ``Lattice.prism_shear_weights``)."""
-    p = [x[prism_nodes[:, b]] for b in range(6)]
-    return jnp.stack([sum(p[b] * shear_weights[:, k, b, None] for b in range(6))
-                      for k in range(3)])
+    return tuple(sum(corners[b] * shear_weights[:, k, b, None] for b in range(6))
+                 for k in range(3))
 
 
 def transverse_shear(f):
-    """(nprism, 2) engineering shear strains γ_a = (F t_a)·(F n) from the stretched frame
-    ``f (3, nprism, 3)``: zero at rest and unchanged by rotations."""
-    return jnp.stack([jnp.sum(f[0] * f[2], -1), jnp.sum(f[1] * f[2], -1)], axis=-1)
+    """(γ₁, γ₂), each (nprism,): engineering shear strains γ_a = (F t_a)·(F n) of the stretched
+    frame ``f``, zero at rest and unchanged by rotations."""
+    return jnp.sum(f[0] * f[2], -1), jnp.sum(f[1] * f[2], -1)
 
 
 def transverse_shear_increment(f, df):
-    """(nprism, 2) the change of γ to first order in the frame's change ``df (3, nprism, 3)``."""
-    return jnp.stack([jnp.sum(df[a] * f[2] + f[a] * df[2], -1) for a in range(2)], axis=-1)
+    """(δγ₁, δγ₂): the change of γ to first order in a change ``df`` of the stretched frame."""
+    return tuple(jnp.sum(df[a] * f[2] + f[a] * df[2], -1) for a in range(2))
 
 
-def shear_energy(x, prism_nodes, shear_weights, rest_volume, shear_stiffness):
+def _shear_quadratic(g, shear_stiffness):
+    """(nprism,) γᵀ G γ for ``g = (γ₁, γ₂)`` and ``shear_stiffness (nprism, 2, 2)``."""
+    return (shear_stiffness[:, 0, 0] * g[0] ** 2 + 2.0 * shear_stiffness[:, 0, 1] * g[0] * g[1]
+            + shear_stiffness[:, 1, 1] * g[1] ** 2)
+
+
+def shear_energy(corners, shear_weights, rest_volume, shear_stiffness):
     """Σ ½ V₀ γᵀ G γ over prisms: the transverse shear the springs under-represent, with
     ``shear_stiffness (nprism, 2, 2)`` Pa. J."""
-    gamma = transverse_shear(prism_stretched_directions(x, prism_nodes, shear_weights))
-    return 0.5 * jnp.sum(rest_volume * jnp.einsum("pa,pab,pb->p", gamma, shear_stiffness, gamma))
+    g = transverse_shear(stretched_frame(corners, shear_weights))
+    return 0.5 * jnp.sum(rest_volume * _shear_quadratic(g, shear_stiffness))
 
 
-def shear_damping_force(x, v, prism_nodes, shear_weights, rest_volume, shear_stiffness,
-                        damping_time, nnode):
-    """(nnode, 3) N: Kelvin–Voigt viscosity of the transverse-shear term, stress τ G γ̇
-    (γ̇ is zero for rigid motion) times −V₀ ∂γ/∂x."""
-    f = prism_stretched_directions(x, prism_nodes, shear_weights)
-    rate = transverse_shear_increment(f, prism_stretched_directions(v, prism_nodes,
-                                                                    shear_weights))
-    stress = damping_time * rest_volume[:, None] * jnp.einsum("pab,pb->pa", shear_stiffness, rate)
+def shear_damping_force(corners, velocities, prism_nodes, shear_weights, rest_volume,
+                        shear_stiffness, damping_time, nnode):
+    """(nnode, 3) N: Kelvin–Voigt viscosity of the transverse-shear term, the stress
+    σ = τ G γ̇ (γ̇ is zero for rigid motion) on the nodes as −V₀ σ · ∂γ/∂x; ``corners`` and
+    ``velocities`` from :func:`prism_corners` of positions and velocities."""
+    f = stretched_frame(corners, shear_weights)
+    rate = transverse_shear_increment(f, stretched_frame(velocities, shear_weights))
+    g = shear_stiffness
+    s0 = damping_time * rest_volume * (g[:, 0, 0] * rate[0] + g[:, 0, 1] * rate[1])
+    s1 = damping_time * rest_volume * (g[:, 1, 0] * rate[0] + g[:, 1, 1] * rate[1])
     # ∂γ_a/∂x_b = w_ab F n + w_nb F t_a
-    pull_t = stress[:, :, None] * f[2][:, None, :]  # (nprism, 2, 3) on F t_a
-    pull_n = stress[:, 0, None] * f[0] + stress[:, 1, None] * f[1]  # (nprism, 3) on F n
-    nodal = -(jnp.einsum("pab,pai->pbi", shear_weights[:, :2], pull_t)
-              + shear_weights[:, 2, :, None] * pull_n[:, None, :])  # (nprism, 6, 3)
-    return jax.ops.segment_sum(nodal.reshape(-1, 3), prism_nodes.reshape(-1), nnode)
+    on_t = s0[:, None] * f[0] + s1[:, None] * f[1]
+    w = shear_weights
+    nodal = [-((s0 * w[:, 0, b] + s1 * w[:, 1, b])[:, None] * f[2] + w[:, 2, b, None] * on_t)
+             for b in range(6)]
+    return jax.ops.segment_sum(jnp.concatenate(nodal), prism_nodes.T.reshape(-1), nnode)
 
 
 def skull_contact_gap(x_free, bone_point, bone_normal, node_vertex):
