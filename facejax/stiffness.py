@@ -64,16 +64,24 @@ def _prism_hessians(model: FaceModel, xa: jax.Array) -> jax.Array:
 
 
 def _shear_hessians(model: FaceModel, p: jax.Array) -> jax.Array:
-    """(nprism, 18, 18) N/m: Hessian of each prism's transverse-shear term, ``p (nprism, 18)``
-    its node coordinates."""
+    """(nprism, 18, 18) N/m: Hessian of each prism's transverse-shear term ½ V₀ γᵀ G γ,
+    ``p (nprism, 18)`` its node coordinates.
 
-    def energy(q, weights, v0, g):
-        f = weights @ q.reshape(6, 3)  # (3, 3): F t₁, F t₂, F n
-        gamma = jnp.stack([f[0] @ f[2], f[1] @ f[2]])
-        return 0.5 * v0 * gamma @ g @ gamma
-
-    return jax.vmap(jax.hessian(energy))(p, model.prism_shear_weights, model.prism_rest_volume,
-                                         model.shear_stiffness())
+    With f_k = Σ_b w_kb x_b and γ_a = f_a · f_n, ∂γ_a/∂x_b = w_ab f_n + w_nb f_a and
+    ∂²γ_a/∂x_b∂x_c = (w_ab w_nc + w_nb w_ac) I₃, so the Hessian is
+    V₀ (Σ_ab G_ab ∇γ_a ∇γ_bᵀ + Σ_a (G γ)_a ∇²γ_a).
+    """
+    w = model.prism_shear_weights  # (nprism, 3, 6)
+    f = jnp.einsum("pkb,pbi->pki", w, p.reshape(-1, 6, 3))  # (nprism, 3, 3): F t₁, F t₂, F n
+    gamma = jnp.einsum("pai,pi->pa", f[:, :2], f[:, 2])
+    grad = (w[:, :2, :, None] * f[:, 2, None, None, :]
+            + w[:, 2, None, :, None] * f[:, :2, None, :]).reshape(-1, 2, 18)
+    g = model.shear_stiffness()
+    v0 = model.prism_rest_volume[:, None, None]
+    stress = jnp.einsum("pab,pb->pa", g, gamma)
+    coupling = jnp.einsum("pa,pab,pc->pbc", stress, w[:, :2], w[:, 2])  # Σ_a σ_a w_a w_nᵀ
+    curvature = jnp.kron(coupling + jnp.swapaxes(coupling, 1, 2), jnp.eye(3, dtype=p.dtype))
+    return v0 * (jnp.einsum("pai,pab,pbj->pij", grad, g, grad) + curvature)
 
 
 def _fibre_hessians(model: FaceModel, x: jax.Array, controls: Controls) -> jax.Array:

@@ -60,11 +60,13 @@ def _activation_rmse(u, truth, unidentifiable):
     return float(np.sqrt(np.mean((u[:, keep] - act[: len(u), keep]) ** 2)))
 
 
-def test_noise_free_landmarks_recover_activations(tmp_path):
+@pytest.mark.parametrize("seed", [2031, pytest.param(4177, marks=pytest.mark.slow),
+                                  pytest.param(7019, marks=pytest.mark.slow)])
+def test_noise_free_landmarks_recover_activations(tmp_path, seed):
     """Projected ground-truth points: activation RMSE <= 0.03, mean residual <= 0.3 px."""
     from facejax.fit.io import read_features, read_truth
 
-    folder = _clip(tmp_path / "clip", seed=2031)
+    folder = _clip(tmp_path / "clip", seed=seed)
     feats = read_features(folder)  # a clip folder: its noise-free projected truth
     _, fit, ident = _fit(feats)
     truth = read_truth(folder, len(fit.u))
@@ -75,12 +77,11 @@ def test_noise_free_landmarks_recover_activations(tmp_path):
 
 
 @pytest.mark.slow  # renders, tracks and fits a clip: minutes on 2 cores
-@pytest.mark.parametrize("seed", [4177, 7019])
-@pytest.mark.xfail(reason="target not met: measured 0.063 (seed 4177: AU1+AU10+AU12) and 0.11 "
-                   "(seed 7019: AU1+AU4+AU9) at 0.26-0.32 px residuals. Seed 7019's nose tip "
-                   "and a nostril move 2.6 and 4.9 px but are tracked at 1.1 and 1.9 px with "
-                   "confidence ~0.9 (the nose's shading does not move with its skin), so "
-                   "procerus, nasalis and levator labii alaeque nasi come out low", strict=False)
+@pytest.mark.parametrize("seed", [4177, pytest.param(7019, marks=pytest.mark.xfail(
+    reason="target not met: measured 0.107 (seed 7019: AU1+AU4+AU9; seed 4177 gives 0.051) at "
+           "0.26 px residual. The nose points (ibug 27, 32-34) are tracked 2.3-3.8 px off by the "
+           "last frame with high confidence (the nose's shading does not move with its skin), "
+           "so procerus, nasalis and levator labii alaeque nasi come out low", strict=True))])
 def test_tracked_video_features_recover_activations(tmp_path, seed):
     """Features tracked from the rendered video: activation RMSE <= 0.06."""
     from facejax.commands.fit import _track_video
