@@ -113,9 +113,7 @@ def _incremental_potential(x, args, dt):
     dg = tf.transverse_shear_increment(
         tf.stretched_frame(tf.prism_corners(xa, model.prism_nodes), w),
         tf.stretched_frame(tf.prism_corners(dx, model.prism_nodes), w))
-    g = model.shear_stiffness()
-    shear = jnp.sum(model.prism_rest_volume * (g[:, 0, 0] * dg[0] ** 2 + 2.0 * g[:, 0, 1] * dg[0]
-                                               * dg[1] + g[:, 1, 1] * dg[1] ** 2))
+    shear = jnp.sum(model.prism_rest_volume * tf.shear_quadratic(dg, model.shear_stiffness()))
     inertia = 0.5 * jnp.sum(m * (x - state.x - dt * state.v) ** 2) / dt**2
     dissipation = 0.5 * (
         jnp.sum(gamma * de**2) + model.damping_time * shear

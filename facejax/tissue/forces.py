@@ -97,7 +97,7 @@ def transverse_shear_increment(f, df):
     return tuple(jnp.sum(df[a] * f[2] + f[a] * df[2], -1) for a in range(2))
 
 
-def _shear_quadratic(g, shear_stiffness):
+def shear_quadratic(g, shear_stiffness):
     """(nprism,) γᵀ G γ for ``g = (γ₁, γ₂)`` and ``shear_stiffness (nprism, 2, 2)``."""
     return (shear_stiffness[:, 0, 0] * g[0] ** 2 + 2.0 * shear_stiffness[:, 0, 1] * g[0] * g[1]
             + shear_stiffness[:, 1, 1] * g[1] ** 2)
@@ -107,7 +107,7 @@ def shear_energy(corners, shear_weights, rest_volume, shear_stiffness):
     """Σ ½ V₀ γᵀ G γ over prisms: the transverse shear the springs under-represent, with
     ``shear_stiffness (nprism, 2, 2)`` Pa. J."""
     g = transverse_shear(stretched_frame(corners, shear_weights))
-    return 0.5 * jnp.sum(rest_volume * _shear_quadratic(g, shear_stiffness))
+    return 0.5 * jnp.sum(rest_volume * shear_quadratic(g, shear_stiffness))
 
 
 def shear_damping_force(corners, velocities, prism_nodes, shear_weights, rest_volume,

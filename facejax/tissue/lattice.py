@@ -216,8 +216,8 @@ def _fit_prism_springs(p: np.ndarray, volume: np.ndarray):
 
     Returns ``k (nprism, 15)`` ≥ 0 minimising ‖Σ_s k_s L_s² m_s m_sᵀ − V C‖ (the springs'
     uniform-strain stiffness against a ν = 1/4 block of unit modulus), the prisms' transverse-
-    shear frames and weights (:func:`_shear_weights`), the transverse-shear stiffness the springs
-    miss ``(nprism, 2, 2)``, and the relative stiffness errors without and with it.
+    shear weights (:func:`_shear_weights`), the transverse-shear stiffness the springs miss
+    ``(nprism, 2, 2)``, and the relative stiffness errors without and with it.
     """
     d = p[:, _PRISM_SPRINGS[:, 1]] - p[:, _PRISM_SPRINGS[:, 0]]  # (nprism, 15, 3)
     length = np.linalg.norm(d, axis=-1)
