@@ -430,7 +430,7 @@ def test_shear_term_is_rotation_invariant_and_dissipative(model):
     v = jnp.asarray(np.random.default_rng(4).standard_normal(xa.shape))
     f = damping(v)
     # Linear in v and derived from the dissipation R = ½ vᵀ C v: f = −∂R/∂v.
-    dissipation = 0.5 * jnp.sum(-damping(v) * v)
+    dissipation = 0.5 * jnp.sum(-f * v)
     np.testing.assert_allclose(-jax.grad(lambda u: 0.5 * jnp.sum(-damping(u) * u))(v), f,
                                rtol=1e-9, atol=1e-12 * float(jnp.abs(f).max()))
     assert float(dissipation) > 0.0

@@ -243,7 +243,7 @@ def figures_table(fig: dict, title: str):
         ("tissue thickness min / median / max",
          f"{th['min']:.1f} / {th['median']:.1f} / {th['max']:.1f} mm"),
         ("thinned vertices", f"{fig['thinned_vertices']:,}"),
-        ("stiffness error: springs / with residual term",
+        ("stiffness error: springs / with transverse shear",
          f"{fig['spring_fit_error']:.3f} / {fig['stiffness_error']:.3f}"),
         ("mean edge length", f"{fig['mean_edge_mm']:.2f} mm"),
         ("face height (nasion-gnathion)",
