@@ -127,6 +127,7 @@ default)::
     min_confidence = 0.2        # a point below this confidence counts as lost
     reinit = true               # re-acquire lost points (else they stay at confidence 0)
     extra_points = 80           # skin points tracked beyond the 68 landmarks
+    shape_prior = true          # predict failed points by the model's shape space
     # landmark_model = <none>   # OpenCV Facemark model file (init = facemark)
     # landmarks_file = <none>   # first-frame landmark file (init = file)
 
@@ -747,6 +748,7 @@ class TrackingConfig(Section):
     reinit: bool = _f(True, "re-acquire lost points (else they stay at confidence 0)")
     extra_points: int = _f(80, "skin points tracked beyond the 68 landmarks",
                            Interval(0, 100_000))
+    shape_prior: bool = _f(True, "predict failed points by the model's shape space")
     landmark_model: str | None = _f(None, "OpenCV Facemark model file (init = facemark)",
                                     path=True)
     landmarks_file: str | None = _f(None, "first-frame landmark file (init = file)", path=True)

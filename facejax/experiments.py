@@ -650,7 +650,8 @@ def kind_track(cfg: Config, out: Path, progress) -> dict:
         landmarks=t.landmarks_file if t.init == "file" else None,
         import_tracks=None, correspondence=None, fov=cfg.camera.fov_deg,
         level=f.level if f.mesh is None else None, mesh=f.mesh, landmarks_3d=f.landmarks,
-        units=f.units, skin_points=t.extra_points, window=t.window_size)
+        units=f.units, skin_points=t.extra_points, window=t.window_size,
+        no_shape_prior=not t.shape_prior)
     inputs = TR._inputs(args)
     meta = TR.track_into(out, args, inputs, progress, settings=t.tracker_settings())
     metrics = {k: v for k, v in meta["summary"].items() if k != "track_fps"}

@@ -78,7 +78,7 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
 
 @pytest.mark.slow  # renders, tracks and fits a clip: minutes on 2 cores
 @pytest.mark.parametrize("seed", [4177, pytest.param(7019, marks=pytest.mark.xfail(
-    reason="target not met: measured 0.107 (seed 7019: AU1+AU4+AU9; seed 4177 gives 0.051) at "
+    reason="target not met: measured 0.109 (seed 7019: AU1+AU4+AU9; seed 4177 gives 0.051) at "
            "0.26 px residual. The nose points (ibug 27, 32-34) are tracked 2.3-3.8 px off by the "
            "last frame with high confidence (the nose's shading does not move with its skin), "
            "so procerus, nasalis and levator labii alaeque nasi come out low", strict=True))])

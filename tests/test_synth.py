@@ -315,11 +315,14 @@ def _one_line_error(argv, capsys, match):
 # ----------------------------------------------------------------------------- tracking
 
 
-def _track(synth, name, video="video.mkv", frame0_shape=True):
-    """Track a clip folder's video with the clip's camera and points; returns the figures."""
+def _track(synth, name, video="video.mkv", frame0_shape=True, shape_prior=True):
+    """Track a clip folder's video with the clip's camera and points (and the face model's
+    shape space, as ``facejax track`` does by default); returns the figures."""
+    from facejax.reduced import load_or_build_basis
     from facejax.vision import headpose as hp
     from facejax.vision import track as T
     from facejax.vision import tracks_io as io
+    from facejax.vision.shape import shape_model
     from facejax.vision.video import read_video
 
     folder = synth.folders[name]
@@ -331,15 +334,21 @@ def _track(synth, name, video="video.mkv", frame0_shape=True):
     frames, fps = read_video(folder / video)
     ps = T.init_from_camera(frames[0], face, cam, lv, poses[0])
     geo = T.face_geometry(face, ps.ids, ps.vertices, cam)
+    if shape_prior:
+        model = synth.built.model
+        shape = shape_model(synth.built.face.faces, model, load_or_build_basis(model), geo.points)
+        geo = dataclasses.replace(geo, shape=shape)
     tr = T.track_frames(frames, ps, geo, None, fps)
     vis = S.visibility(cam, synth.built.face, synth.clip.skin, lv, poses)
     good = vis & (tr.confidence >= CONFIDENT)
+    ibug = vis & (np.asarray(ps.ids) < 68)[None, :]
     fig = {"confident": T.tracking_error(tr.uv, uv, good),
            "visible": T.tracking_error(tr.uv, uv, vis),
+           "landmarks": T.tracking_error(tr.uv, uv, ibug),
            "confident_share": float(good.sum() / vis.sum()),
            "pose_deg": float(np.nanmax(hp.rotation_error_deg(tr.head_pose[:, :3], poses[:, :3]))),
            "track_fps": tr.info["track_fps"]}
-    print(f"\n{name} {video} frame0_shape={frame0_shape}: "
+    print(f"\n{name} {video} frame0_shape={frame0_shape} shape_prior={shape_prior}: "
           + "; ".join(f"{k} mean {v['mean']:.3f} p95 {v['p95']:.3f} px (n={v['count']})"
                       for k, v in fig.items() if isinstance(v, dict))
           + f"; confident {fig['confident_share']:.0%} of visible; pose max "
@@ -348,17 +357,25 @@ def _track(synth, name, video="video.mkv", frame0_shape=True):
 
 
 def test_tracked_landmarks_vs_truth(synth):
-    """Issue 4: the 2 s smile → surprise clip at 512x512, mean <= 0.5 px, p95 <= 1.5 px."""
+    """Issue 4: the 2 s smile → surprise clip at 512x512, mean <= 0.5 px, p95 <= 1.5 px over
+    every point the renderer sees (the 68 landmarks on their own too), whatever its confidence:
+    the jaw contour, mouth corners and inner lips, where template matches fail, are predicted
+    by the face model's shape space fitted to the tracked points."""
     fig, tr, vis = _track(synth, "base")
-    assert fig["confident"]["mean"] <= MEAN_PX
-    assert fig["confident"]["p95"] <= P95_PX
+    for group in ("visible", "landmarks", "confident"):  # measured 0.24/0.89, 0.37/1.18, 0.17/0.63
+        assert fig[group]["mean"] <= MEAN_PX and fig[group]["p95"] <= P95_PX, group
     assert fig["confident_share"] > 0.7
-    # Every visible point (jaw contour and inner lips included): measured ~0.46 / ~2.2 px.
-    assert fig["visible"]["mean"] <= MEAN_PX * 1.2
-    assert fig["visible"]["p95"] <= 3 * P95_PX
-    # Through MPEG-4 compression: measured ~0.38 / ~1.1 px on confident points.
+    # Through MPEG-4 compression (lossy: 20 % slack; measured 0.40 / 1.31 px over every
+    # visible point, 0.48 / 1.51 px over the landmarks).
     mp4, _, _ = _track(synth, "base", "video.mp4")
-    assert mp4["confident"]["mean"] <= MEAN_PX and mp4["confident"]["p95"] <= 1.2 * P95_PX
+    for group in ("visible", "landmarks"):
+        assert mp4[group]["mean"] <= 1.2 * MEAN_PX and mp4[group]["p95"] <= 1.2 * P95_PX, group
+    # Without the shape prior (neighbours and the rigid face predict failed points): the
+    # confident points still meet the targets; the jaw contour and lips do not (measured
+    # 0.40 / 1.68 px over every visible point, 0.73 / 3.9 px over the landmarks).
+    rigid, _, _ = _track(synth, "base", shape_prior=False)
+    assert rigid["confident"]["mean"] <= MEAN_PX and rigid["confident"]["p95"] <= P95_PX
+    assert rigid["visible"]["p95"] <= 3 * P95_PX
 
 
 def test_tracked_landmarks_with_image_noise(synth):
@@ -366,6 +383,7 @@ def test_tracked_landmarks_with_image_noise(synth):
     fig, _, _ = _track(synth, "noisy")
     assert fig["confident"]["mean"] <= NOISY_MEAN_PX
     assert fig["visible"]["mean"] <= NOISY_MEAN_PX
+    assert fig["landmarks"]["mean"] <= NOISY_MEAN_PX
 
 
 def test_head_pose_on_a_turning_clip(synth):

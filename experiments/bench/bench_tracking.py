@@ -8,8 +8,12 @@ the known camera under a ±15° head yaw over 2 s at 30 frames/s and encoded to 
 of the point vertices, and accuracy is over the points the renderer finds visible.
 
 - ``facejax tracker`` (``track_fps``): the full pipeline of :func:`facejax.vision.track.
-  track_frames`: pyramidal LK prediction with forward–backward check, batched affine LK
-  against first-frame templates, confidence, re-initialisation and the per-frame head pose.
+  track_frames` as ``facejax track`` runs it: pyramidal LK prediction with forward–backward
+  check, the face model's shape space fitted to the tracked points (the prediction for points
+  whose match fails; the level-0 model's cached reduced basis), batched affine LK against
+  first-frame templates, confidence, re-initialisation and the per-frame head pose.
+- ``facejax tracker, no shape prior``: the same with lost points predicted from the rigid
+  face and their neighbours only (``--no-shape-prior``).
 - ``facejax tracker + decode``: the same, reading the frames from the MP4 (end to end).
 - ``baseline: Farneback dense flow`` (the ratio's denominator): ``cv2.calcOpticalFlowFarneback``
   on every frame pair at full resolution, the points moved by the flow sampled at them
@@ -25,6 +29,7 @@ Cases run round-robin ``--repeats`` times; fps is frames / the median wall time 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import sys
@@ -36,11 +41,14 @@ import cv2
 import numpy as np
 
 from facejax.atomic import write_json
+from facejax.commands.face import build_with_basis
+from facejax.eyes import eye_meshes
 from facejax.mesh import generic_face
 from facejax.render import Mesh, Renderer
 from facejax.vision import track as T
 from facejax.vision.camera import frontal_camera, posed_camera, project
 from facejax.vision.headpose import rotation_error_deg
+from facejax.vision.shape import shape_model
 from facejax.vision.video import iter_video, read_video, write_video
 
 SIZE = 512
@@ -52,7 +60,7 @@ def render_clip(nframe: int):
     face = generic_face(1)
     cam = frontal_camera(SIZE, SIZE)
     lv = T.default_landmark_vertices(face)
-    eyes = T._eyes(face)
+    eyes = eye_meshes(face)
     yaw = np.radians(YAW_DEG) * np.sin(2 * np.pi * np.arange(nframe) / nframe)
     frames, truth, vis = [], [], []
     for k in range(nframe):
@@ -121,17 +129,21 @@ def main(argv=None) -> int:
     frames, _ = read_video(mp4)
     settings = T.TrackerSettings()
     points = T.init_from_camera(frames[0], face, cam, lv, settings=settings)
-    geo = T.face_geometry(face, points.ids, points.vertices, cam)
+    rigid = T.face_geometry(face, points.ids, points.vertices, cam)
+    b, rb = build_with_basis({"level": 0})
+    geo = dataclasses.replace(rigid, shape=shape_model(b.face.faces, b.model, rb, rigid.points))
     results: dict = {}
 
-    def ours(src):
-        tr = T.track_frames(src, points, geo, settings, FPS)
-        results["ours"] = tr
+    def ours(src, geometry=geo):
+        tr = T.track_frames(src, points, geometry, settings, FPS)
+        if geometry is geo:
+            results["ours"] = tr
         return tr.uv
 
     cases = {
         "facejax tracker": lambda: ours(frames),
         "facejax tracker + decode": lambda: ours(iter_video(mp4)),
+        "facejax tracker, no shape prior": lambda: ours(frames, rigid),
         "baseline: Farneback dense flow": lambda: farneback(frames, truth[0]),
         "baseline: LK, no pyramid": lambda: lk(frames, truth[0], 0),
         "reference: pyramidal LK only": lambda: lk(frames, truth[0], 3),
@@ -178,6 +190,7 @@ def main(argv=None) -> int:
             "track_best_fps": rows[main_name]["best_fps"],
             "track_cpu_fps": rows[main_name]["cpu_fps"],
             "track_decode_fps": rows["facejax tracker + decode"]["fps"],
+            "track_no_shape_prior_fps": rows["facejax tracker, no shape prior"]["fps"],
             "baseline_fps": rows[base_name]["fps"],
             "baseline_ratio": ratio,
             "baseline": "cv2.calcOpticalFlowFarneback per frame pair, sampled at the points",

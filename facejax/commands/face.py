@@ -165,6 +165,23 @@ def build(spec: dict, dtype=None) -> Built:
     return Built(face, params, lattice, model, dt, times)
 
 
+def build_with_basis(spec: dict, prog=None):
+    """(:class:`Built`, :class:`~facejax.reduced.ReducedBasis`): the face's model and its
+    reduced basis (built once per face, a few minutes on level 0, then cached on disk), with
+    a progress task on ``prog`` when given."""
+    from facejax.reduced import load_or_build_basis, snapshot_count
+
+    b = build(spec)
+    n = snapshot_count(b.model)
+    task = None if prog is None else prog.add_task("reduced basis (cached after the first run)",
+                                                   total=n)
+    rb = load_or_build_basis(b.model, on_snapshot=None if prog is None
+                             else (lambda: prog.advance(task)))
+    if prog is not None:
+        prog.update(task, completed=n)
+    return b, rb
+
+
 def figures(b: Built) -> dict:
     """The model's figures (the JSON of ``facejax info``)."""
     import numpy as np

@@ -98,17 +98,10 @@ def observer_for(face_spec: dict, camera, vertices, prog=None):
     import jax
     import jax.numpy as jnp
 
-    from facejax.commands.face import build
+    from facejax.commands.face import build_with_basis
     from facejax.fit.observe import Observer
-    from facejax.reduced import load_or_build_basis, snapshot_count
 
-    b = build(face_spec)
-    task = None if prog is None else prog.add_task("reduced basis (cached after the first run)",
-                                                   total=snapshot_count(b.model))
-    rb = load_or_build_basis(b.model, on_snapshot=None if prog is None
-                             else (lambda: prog.advance(task)))
-    if prog is not None:
-        prog.update(task, completed=snapshot_count(b.model))
+    b, rb = build_with_basis(face_spec, prog)
     verts = np.asarray(vertices)
     if verts.max() >= b.face.nvert:
         raise FacejaxError(f"feature vertex {int(verts.max())} is beyond this face's "

@@ -19,6 +19,12 @@ FacemarkLBF model fitted in the Haar face box), a known camera (``--camera``, or
 lists the point vertices), else the model's mean shape in the Haar face box. Without a camera
 file the camera is a nominal one (``--fov``), so head poses are relative to it.
 
+Points whose template match fails (mouth corners in a smile, inner lips, the jaw contour) are
+predicted by the face model's shape space fitted to the tracked points
+(:mod:`facejax.vision.shape`; the generic face's level-0 reduced basis, built once and cached,
+or an imported face's own); ``--no-shape-prior`` predicts them from the rigid face and their
+neighbours only.
+
 The folder is built under a temporary name beside ``--out`` and renamed onto it when complete;
 an existing ``--out`` is replaced only when empty or an earlier facejax results folder (unless
 ``--force``).
@@ -27,6 +33,7 @@ an existing ``--out`` is replaced only when empty or an earlier facejax results 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -100,6 +107,10 @@ def register(subparsers) -> None:
                                      "is no clip.json (default 80)")
     t.add_argument("--window", type=positive_integer("--window"), default=21, metavar="PX",
                    help="template window, odd pixels (default 21)")
+    t.add_argument("--no-shape-prior", action="store_true",
+                   help="predict points whose match fails from the rigid face and their "
+                        "neighbours only, without the face model's shape space (which needs "
+                        "the model's reduced basis: built once per face, then cached)")
     p.set_defaults(handler=cmd_track)
 
 
@@ -305,6 +316,11 @@ def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dic
         prog.update(task, total=1, completed=1)
         geometry = T.face_geometry(face, points.ids, points.vertices, cam,
                                    camera_known=camera is not None)
+        if not args.no_shape_prior:
+            t = time.perf_counter()
+            geometry = dataclasses.replace(geometry, shape=_shape_prior(spec, geometry.points,
+                                                                        prog))
+            timings["shape_prior_s"] = time.perf_counter() - t
         task = prog.add_task(f"tracking {points.npoint} points", total=nframe)
 
         def all_frames():
@@ -323,8 +339,6 @@ def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dic
                                    camera_known=camera is not None)
         poses, rms = track_head_pose(tracks.uv, geometry.points, cam, tracks.confidence,
                                      geometry.rigid, progress=lambda: prog.advance(task))
-        import dataclasses
-
         tracks = dataclasses.replace(tracks, head_pose=poses, pose_rms=rms)
 
     summary = _summary(tracks, settings)
@@ -357,6 +371,10 @@ def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dic
         "head_pose_convention": "x_world = R(r) x_face + t (facejax.vision.camera."
                                 "head_pose_transform), r axis-angle rad, t m",
         "face": spec,
+        "shape_prior": None if mode == "--import-tracks" or args.no_shape_prior else
+        {"model": {"level": 0} if "level" in spec else spec,
+         "about": "points whose match fails are predicted from the face model's shape space "
+                  "fitted to the tracked points (facejax.vision.shape)"},
         "clip": None if clip is None else str(clip_path),
         "summary": summary,
         "timings_s": {k: round(v, 4) for k, v in timings.items()},
@@ -370,6 +388,17 @@ def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dic
     return meta
 
 
+
+
+def _shape_prior(spec: dict, points, prog):
+    """The face model's shape space at the tracked points (:mod:`facejax.vision.shape`).
+    The generic face's comes from its level-0 model at every level (interpolated on the skin:
+    one cached basis serves them all); an imported face's from its own model."""
+    from facejax.commands.face import build_with_basis
+    from facejax.vision.shape import shape_model
+
+    b, rb = build_with_basis({"level": 0} if "level" in spec else spec, prog)
+    return shape_model(b.face.faces, b.model, rb, points)
 
 
 def _import(args, face, w, h, fps, nframe):
@@ -446,6 +475,7 @@ def _config(args, spec, mode, cam_desc, settings) -> dict:
         "fov_deg": args.fov,
         "face": spec,
         "skin_points": args.skin_points,
+        "shape_prior": not args.no_shape_prior,
         "tracker": settings.to_json(),
         "facejax": __version__,
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),

@@ -104,6 +104,10 @@ class TrackerSettings:
       prediction_sigma: uncertainty of a point's prediction from the model and its
         neighbours, pixels; each template match is fused with it by information, so a match
         along an edge (aperture problem) does not slide (0: no fusion).
+      shape_prediction_sigma: the same when the geometry carries the face model's shape
+        space (:mod:`facejax.vision.shape`): that prediction is the better one.
+      shape_energy: energy scale of the shape prior, J (:func:`facejax.vision.shape.
+        fit_shape`): larger lets the fitted shape follow the tracked points more freely.
       precision: localisation precision (pixels) at which the texture factor is 1/2: a
         template's predicted precision is ``noise_level / sqrt(N_eff λ_min)`` (λ_min the min
         eigenvalue of its weighted structure tensor, N_eff its effective pixel count), and
@@ -135,6 +139,8 @@ class TrackerSettings:
     neighbours: int = 6
     noise_level: float = 2.0
     prediction_sigma: float = 1.5
+    shape_prediction_sigma: float = 0.7
+    shape_energy: float = 2e-3
     edge_agreement: float = 1.0
     precision: float = 0.2
     visibility_low: float = -0.05
@@ -218,7 +224,9 @@ class FaceGeometry:
     (n, n) distances between the points over the mesh, m (inf when farther than
     :data:`NEIGHBOUR_RADIUS` or unknown): neighbours are taken on the same side of the mouth
     slit and eye openings. ``camera_known`` says whether the camera is the clip's own (else a
-    nominal one)."""
+    nominal one). ``shape``: the face model's shape space at the points
+    (:func:`facejax.vision.shape.shape_model`), or None to predict lost points from the rigid
+    model and their neighbours only."""
 
     camera: object
     points: np.ndarray
@@ -226,10 +234,13 @@ class FaceGeometry:
     rigid: np.ndarray
     camera_known: bool = True
     surface_distance: np.ndarray | None = None
+    shape: object | None = None  # facejax.vision.shape.ShapeModel of the points
 
 
-def face_geometry(face, ids, vertices, camera, camera_known: bool = True) -> FaceGeometry:
-    """:class:`FaceGeometry` for points tied to ``vertices`` (-1: unknown → NaN) of ``face``."""
+def face_geometry(face, ids, vertices, camera, camera_known: bool = True,
+                  shape=None) -> FaceGeometry:
+    """:class:`FaceGeometry` for points tied to ``vertices`` (-1: unknown → NaN) of ``face``;
+    ``shape``: a :class:`facejax.vision.shape.ShapeModel` of the same points, or None."""
     vertices = np.asarray(vertices, dtype=np.int64)
     ok = vertices >= 0
     if np.any(vertices >= face.nvert):
@@ -247,7 +258,7 @@ def face_geometry(face, ids, vertices, camera, camera_known: bool = True) -> Fac
         idx = np.flatnonzero(ok)
         dist[np.ix_(idx, idx)] = d[:, vertices[ok]]
     return FaceGeometry(camera, pts, nrm, hp.rigid_weights(ids, vertices, face), camera_known,
-                        dist)
+                        dist, shape)
 
 
 def nominal_camera(width: int, height: int, fov_deg: float = 30.0):
@@ -1074,6 +1085,9 @@ class Tracker:
             self._solve_pose(self.uv, self.conf)
         self.stats = {"refined": 0, "predicted": 0, "lost": 0, "reinitialised": 0}
         self.lost = np.zeros(n, bool)  # lost once (kept at confidence 0 without reinit)
+        self._shaped = geometry is not None and geometry.shape is not None
+        self.shape_fit = None
+        self.model_uv = None  # the model's projection at the last prediction
 
     # -- pieces
 
@@ -1153,12 +1167,27 @@ class Tracker:
         motion = np.median(q[aidx] - prev_uv[aidx], axis=1)
         pred = prev_uv + motion
         if g is not None and self.pose is not None:
-            model = _project(g.camera, self.pose, g.points)
+            model = self._model_points(q, anchors, prev_conf)
             off = np.median(q[aidx] - model[aidx], axis=1)
             mp = model + off
             use = np.isfinite(mp).all(1)
             pred[use] = mp[use]
         return np.where(np.isfinite(pred), pred, q)
+
+    def _model_points(self, q, anchors, prev_conf):
+        """(n, 2): the face model's projection, deformed to fit the anchors when the
+        geometry carries a shape model (:mod:`facejax.vision.shape`), else rigid."""
+        g = self.geo
+        if g.shape is None:
+            return _project(g.camera, self.pose, g.points)
+        from facejax.vision import shape as sh
+
+        if self.shape_fit is None:
+            self.shape_fit = sh.start_fit(g.shape, g.camera, self.pose)
+        self.shape_fit = sh.fit_shape(g.shape, g.camera, q, np.where(anchors, prev_conf, 0.0),
+                                      self.shape_fit, energy=self.s.shape_energy)
+        self.model_uv = sh.project(g.shape, g.camera, self.shape_fit)
+        return self.model_uv
 
     # -- one frame
 
@@ -1199,7 +1228,8 @@ class Tracker:
         # Accepted matches are fused with the prediction by their information: along an edge
         # (lid or lip margin, aperture problem) the match says little and the prediction from
         # the model and the neighbours holds the point; elsewhere the match dominates.
-        c = _fuse(c, cov * s.noise_level**2, pred, s.prediction_sigma)
+        c = _fuse(c, cov * s.noise_level**2, pred,
+                  s.shape_prediction_sigma if self._shaped else s.prediction_sigma)
         # Rejected points: the model/neighbour prediction (a failed template match also casts
         # doubt on the frame-to-frame flow there).
         uv = np.where(accept[:, None], c, pred if self.geo is not None else q)
@@ -1210,6 +1240,10 @@ class Tracker:
         conf = np.where(accept, c_match * np.where(good, 0.5 + 0.5 * c_fb, 0.6),
                         np.where(good, 0.25 * c_fb, 0.0))
         conf *= self.texture_factor
+        if self._shaped:
+            # A match the tracker does not trust (below the lost line: weak texture, the
+            # jaw contour, a lip rim) is less accurate than the fitted model's projection.
+            uv = np.where((accept & (conf < s.lost_confidence))[:, None], pred, uv)
         conf = np.where(self._inside(uv), conf, 0.0)
         # Visibility under the head pose solved from the final points.
         if self.geo is not None and self._solve_pose(uv, conf):
@@ -1219,7 +1253,8 @@ class Tracker:
                            _ramp(cosv, s.visibility_low, s.visibility_high), 1.0)
             hidden = vis <= 0
             if np.any(hidden):  # back-facing: carry the model's position, confidence 0
-                model = _project(g.camera, self.pose, g.points)
+                model = _project(g.camera, self.pose, g.points) if self.model_uv is None \
+                    else self.model_uv
                 keep = hidden & np.isfinite(model).all(1)
                 uv[keep] = model[keep]
             conf = conf * vis
