@@ -148,6 +148,7 @@ default)::
     pose = "joint"                  # head pose: joint (estimated) or given (head_pose.csv)
     warm_start = true               # start each frame from the previous frame's solution
     batch_frames = 1                # frames solved together with vmap
+    window_average = true           # tracked points as the tracker's window averages
     # level = <none>                # Loop level used inside the fit (none: face.level)
     # transducer = <none>           # trained transducer folder (method transducer, hybrid)
 
@@ -798,6 +799,7 @@ class FitConfig(Section):
         "joint", "head pose: joint (estimated) or given (head_pose.csv)")
     warm_start: bool = _f(True, "start each frame from the previous frame's solution")
     batch_frames: int = _f(1, "frames solved together with vmap", Interval(1, 1 << 16))
+    window_average: bool = _f(True, "tracked points as the tracker's window averages")
     level: int | None = _f(None, "Loop level used inside the fit (none: face.level)",
                            Interval(MIN_LEVEL, MAX_LEVEL))
     transducer: str | None = _f(None, "trained transducer folder (method transducer, hybrid)",

@@ -321,16 +321,24 @@ def test_fit_solver_names_agree_with_the_config_schema():
     assert tuple(SOLVERS) == tuple(FIT_SOLVERS)
 
 
-def test_frame_cost_pose_gradient_matches_finite_differences_on_the_patch(patch_model):
+@pytest.mark.parametrize("window_px", [0.0, 8.0])
+def test_frame_cost_pose_gradient_matches_finite_differences_on_the_patch(patch_model,
+                                                                          window_px):
     """The observation and frame cost differentiated with respect to the head pose (fast: the
-    patch has no muscles, so the pose is what moves its points)."""
+    patch has no muscles, so the pose is what moves its points), with the points as vertices
+    and as a tracker's window averages (:func:`facejax.fit.observe.with_window`)."""
+    from conftest import _patch_face
+
     from facejax.fit.frame import FitSettings, FrameData, residual_vector
-    from facejax.fit.observe import NFIT, Observer
+    from facejax.fit.observe import NFIT, Observer, with_window
     from facejax.vision.camera import frontal_camera
 
     rb, _ = _patch_basis(patch_model)
     obs = Observer(patch_model, rb, frontal_camera(256, 256), jnp.arange(patch_model.nvert),
                    R.ReducedSolver(newton_steps=200, tol=1e-13, cg_steps=40, cg_rtol=1e-12))
+    if window_px:
+        obs = with_window(obs, _patch_face(6).faces, np.zeros(6), window_px)
+        assert obs.stencil is not None and float(jnp.max(obs.stencil[1][:, 1])) > 0.05
     rng = np.random.default_rng(2)
     target = jnp.asarray(rng.uniform(100, 150, (patch_model.nvert, 2)))
     d = FrameData(target, jnp.ones(patch_model.nvert), jnp.zeros(NFIT), jnp.zeros(6),

@@ -41,9 +41,12 @@ def _clip(folder, seed, size=384, **kw):
 def _fit(features, settings=None):
     from facejax.commands.fit import observer_for
     from facejax.fit.frame import FitSettings, fit_frames
+    from facejax.fit.observe import with_window
     from facejax.fit.uncertainty import frame_std, identifiability
 
-    _, obs = observer_for(features.face, features.camera, features.vertices)
+    b, obs = observer_for(features.face, features.camera, features.vertices)
+    if features.window_sigma_px:  # tracked points: the tracker's window averages
+        obs = with_window(obs, b.face.faces, features.head_pose[0], features.window_sigma_px)
     fit = fit_frames(obs, features.uv, features.confidence, features.head_pose,
                      settings or FitSettings())
     _, fisher, sigma = frame_std(obs, fit, features.uv, features.confidence)
@@ -78,12 +81,15 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
 
 @pytest.mark.slow  # renders, tracks and fits a clip: minutes on 2 cores
 @pytest.mark.parametrize("seed", [4177, pytest.param(7019, marks=pytest.mark.xfail(
-    reason="target not met: measured 0.109 (seed 7019: AU1+AU4+AU9; seed 4177 gives 0.051) at "
-           "0.26 px residual. The nose points (ibug 27, 32-34) are tracked 2.3-3.8 px off by the "
-           "last frame with high confidence (the nose's shading does not move with its skin), "
-           "so procerus, nasalis and levator labii alaeque nasi come out low", strict=True))])
+    reason="target not met: measured 0.066 (seed 7019: AU1+AU4+AU9; seed 4177 gives 0.042) "
+           "with the points fitted as the tracker's window averages (0.110 as single "
+           "vertices). What is left is the midline: procerus is split 0.07 / 0.50 right / left "
+           "against 0.40 each, and the nose muscles come out low (nasalis 0.16 against 0.37: "
+           "the nose skin slides under AU9 with too little albedo texture to follow)",
+    strict=True))])
 def test_tracked_video_features_recover_activations(tmp_path, seed):
-    """Features tracked from the rendered video: activation RMSE <= 0.06."""
+    """Features tracked from the rendered video: activation RMSE <= 0.06 (the points are
+    fitted as what the tracker measures, the window-weighted average of the skin's motion)."""
     from facejax.commands.fit import _track_video
     from facejax.fit.io import read_truth
 

@@ -198,7 +198,7 @@ def write_resynthesis(path: Path, b, obs, fit, feats, frames, tick=None) -> None
     import cv2
     import jax.numpy as jnp
 
-    from facejax.fit.observe import project_points, skin
+    from facejax.fit.observe import feature_points, project_points, skin
     from facejax.scene import FaceRenderer
     from facejax.vision.video import write_video
 
@@ -210,7 +210,7 @@ def write_resynthesis(path: Path, b, obs, fit, feats, frames, tick=None) -> None
         u, p, q = (jnp.asarray(a[k], dtype) for a in (fit.u, fit.pose, fit.q))
         x = np.asarray(skin(obs, u, q), np.float64)
         img = renderer.render(x, head_pose=(fit.pose[k, :3], fit.pose[k, 3:]))
-        uv = np.asarray(project_points(obs, p, jnp.asarray(x[np.asarray(obs.vertices)], dtype)))
+        uv = np.asarray(project_points(obs, p, feature_points(obs, jnp.asarray(x, dtype))))
         over = frames[k].copy()
         for (a, c), conf in zip(feats.uv[k], feats.confidence[k], strict=True):
             if conf > 0:
@@ -274,7 +274,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
     from facejax.controls import CONTROL_NAMES
     from facejax.fit import io as fio
     from facejax.fit.frame import fit_frames
-    from facejax.fit.observe import FIT_INDEX, NFIT
+    from facejax.fit.observe import FIT_INDEX, NFIT, with_window
     from facejax.fit.uncertainty import frame_std, identifiability
     from facejax.vision.camera import intrinsics_from_fov
 
@@ -314,6 +314,8 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
     pose0 = feats.head_pose[:n] if feats.head_pose is not None else None
     if pose0 is None or not np.all(np.isfinite(pose0)):
         pose0 = _initial_pose(obs, uv, conf, pose0)
+    if settings.window_average and feats.window_sigma_px:
+        obs = with_window(obs, b.face.faces, pose0[0], feats.window_sigma_px)
     u0 = None
     if method in ("transducer", "hybrid"):
         from facejax.transducer import load_transducer, predict
@@ -380,6 +382,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
         "solver": settings.solver, "settings": settings.__dict__, "frames": n,
         "fps": feats.fps, "points": int(uv.shape[1]), "face": spec,
         "reduced_rank": int(obs.basis.rank), "fitted_controls": NFIT,
+        "window_average_sigma_px": feats.window_sigma_px if obs.stencil is not None else None,
         "residual_px": [round(float(r), 4) for r in fit.residual_px],
         "mean_residual_px": float(np.mean(fit.residual_px)),
         "converged": [bool(c) for c in fit.converged],

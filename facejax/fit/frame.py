@@ -89,6 +89,7 @@ class FitSettings:
     pose: str = "joint"  # joint | given
     warm_start: bool = True  # each frame starts from the previous answer (else from neutral)
     batch_frames: int = 1
+    window_average: bool = True  # tracked points as the tracker's window averages (stencil)
 
     def __post_init__(self):
         if self.solver not in SOLVERS:

@@ -38,6 +38,7 @@ class Features:
     source: Path
     clip_folder: Path | None  # a synth clip folder (with truth/) when known
     video: Path | None = None  # the video the features came from, when known
+    window_sigma_px: float | None = None  # the tracker's template window σ (facejax track)
 
 
 def _json(path: Path) -> dict:
@@ -142,10 +143,15 @@ def read_features(path, face=None) -> Features:
     clip = meta.get("clip")
     clip_folder = Path(clip).parent if clip else None
     video = Path(meta["video"]) if meta.get("video") else None
+    sigma = (meta.get("tracker") or {}).get("sigma")
+    if sigma is not None and not (isinstance(sigma, int | float) and sigma >= 0):
+        raise FacejaxError(f"{meta_path}: tracker.sigma must be a non-negative number of "
+                           f"pixels, got {sigma!r}")
     return Features(uv=uv, confidence=conf, vertices=vertices, ids=np.asarray(keys),
                     head_pose=pose, camera=camera, width=width, height=height,
                     fps=float(meta.get("fps", 30.0)), face=meta.get("face"), source=csv,
-                    clip_folder=clip_folder, video=video)
+                    clip_folder=clip_folder, video=video,
+                    window_sigma_px=None if sigma is None else float(sigma))
 
 
 def check_camera(camera, width: int, height: int, where: str) -> None:

@@ -2,6 +2,9 @@
 
     uv = project(camera ∘ head pose, skin vertices of the face at static equilibrium(controls))
 
+(or, for points from a template tracker, fixed window-weighted averages of the skin around
+those vertices: :func:`with_window`, :mod:`facejax.fit.stencil`).
+
 The equilibrium is the reduced one (:mod:`facejax.reduced`), so one observation costs a few
 dense Newton steps in ~80 unknowns and its Jacobian with respect to the ~40 controls one small
 solve per control. Every function here is traceable (call it inside a jit or vmap).
@@ -53,7 +56,10 @@ class Observer(eqx.Module):
     """Everything the observation needs besides the controls and the pose.
 
     model, basis: the face and its reduced basis; camera: intrinsics and extrinsics (the head
-    pose is folded in per frame); vertices (n,) int: the mesh vertex of every feature point.
+    pose is folded in per frame); vertices (n,) int: the mesh vertex of every feature point;
+    stencil: None (each point is its vertex) or ``(index (n, k), weight (n, k), offset (n, 3))``
+    of :func:`facejax.fit.stencil.window_stencil`: each point is the tracker's window-weighted
+    average of the skin (see :func:`with_window`).
     """
 
     model: FaceModel
@@ -61,6 +67,7 @@ class Observer(eqx.Module):
     camera: Camera
     vertices: jax.Array
     solver: ReducedSolver = eqx.field(static=True, default=ReducedSolver())
+    stencil: tuple[jax.Array, jax.Array, jax.Array] | None = None
 
     @property
     def npoint(self) -> int:
@@ -103,8 +110,34 @@ def linearization(obs: Observer, u: jax.Array, q: jax.Array) -> tuple[jax.Array,
 
 def points_3d(obs: Observer, u: jax.Array, q: jax.Array) -> jax.Array:
     """(n, 3) m: the feature points (face frame) at reduced coordinates ``q`` under ``u``."""
-    c = _controls(obs, u)
-    return skin_positions(obs.model, positions(obs.model, obs.basis, c, q))[obs.vertices]
+    return feature_points(obs, skin(obs, u, q))
+
+
+def feature_points(obs: Observer, skin_x: jax.Array) -> jax.Array:
+    """(n, 3) m: the feature points of skin positions ``skin_x`` (nvert, 3)."""
+    if obs.stencil is None:
+        return skin_x[obs.vertices]
+    index, weight, offset = obs.stencil
+    return jnp.einsum("nk,nkd->nd", weight, skin_x[index]) + offset
+
+
+def with_window(obs: Observer, faces, pose0, sigma_px: float) -> Observer:
+    """``obs`` whose features are window averages (:func:`facejax.fit.stencil.window_stencil`)
+    of a tracker with window weight ``sigma_px`` (px), laid out on the neutral face seen at
+    head pose ``pose0`` (6,) (the first frame's)."""
+    from facejax.fit.stencil import window_stencil
+
+    nv = obs.model.nvert
+    neutral = np.asarray(obs.basis.origin, np.float64)[:nv]
+    cam = posed_camera(obs.camera, jnp.asarray(pose0[:3], obs.basis.origin.dtype),
+                       jnp.asarray(pose0[3:], obs.basis.origin.dtype))
+    pixels = np.asarray(project(cam, jnp.asarray(neutral, obs.basis.origin.dtype)), np.float64)
+    index, weight, offset = window_stencil(neutral, faces, np.asarray(obs.vertices), pixels,
+                                           sigma_px)
+    dtype = obs.basis.origin.dtype
+    stencil = (jnp.asarray(index, jnp.int32), jnp.asarray(weight, dtype),
+               jnp.asarray(offset, dtype))
+    return eqx.tree_at(lambda o: o.stencil, obs, stencil, is_leaf=lambda x: x is None)
 
 
 def project_points(obs: Observer, pose: jax.Array, p: jax.Array) -> jax.Array:

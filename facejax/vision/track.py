@@ -593,13 +593,19 @@ def refine_affine(
 
 
 def _mesh_graph(face):
+    return mesh_graph(face.vertices, face.faces)
+
+
+def mesh_graph(vertices, faces):
+    """(nvert, nvert) sparse graph of a triangle mesh's edges weighted by their length (m):
+    distances over the surface (scipy's ``dijkstra``)."""
     import scipy.sparse as sp
 
-    f = face.faces
+    f = np.asarray(faces)
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     e = np.unique(np.sort(e, axis=1), axis=0)
-    w = np.linalg.norm(face.vertices[e[:, 0]] - face.vertices[e[:, 1]], axis=1)
-    n = face.nvert
+    w = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
+    n = len(vertices)
     return sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
                          shape=(n, n)).tocsr()
 
