@@ -315,9 +315,14 @@ def potential_energy(model: FaceModel, x: jax.Array, controls: Controls) -> jax.
     Every conservative stage adds its energy here; −∇Π is the conservative force.
     """
     bone, normal = bone_pose(model, controls)
-    e = tissue_energy(model, x, bone)
-    e = e + muscle_energy(model.muscles, x, muscle_anchors(model, controls.jaw),
-                          controls.activation)
+    return tissue_energy(model, x, bone) + body_energy(model, x, controls, bone, normal)
+
+
+def body_energy(model: FaceModel, x: jax.Array, controls: Controls, bone: jax.Array,
+                normal: jax.Array) -> jax.Array:
+    """Π without the tissue's elastic energy: muscles, lids, skull contact (against ``bone``,
+    ``normal`` of :func:`bone_pose`), gravity and the external load, J."""
+    e = muscle_energy(model.muscles, x, muscle_anchors(model, controls.jaw), controls.activation)
     e = e + eyelid_energy(model, x, controls.eyelid)
     e = e + tf.skull_contact_energy(x, bone, normal, model.node_vertex, model.contact_k,
                                     model.contact_margin)
@@ -360,9 +365,22 @@ def damping_force(model: FaceModel, x: jax.Array, v: jax.Array, controls: Contro
 
 
 def total_force(model: FaceModel, state: FaceState, controls: Controls) -> jax.Array:
-    """(nfree, 3) N: the sum of all force stages acting on the free nodes."""
-    return (conservative_force(model, state.x, controls)
-            + damping_force(model, state.x, state.v, controls))
+    """(nfree, 3) N: the sum of all force stages acting on the free nodes — the conservative
+    force −∇Π plus :func:`damping_force` — with the tissue's elastic and viscous parts computed
+    together in one pass per element kind (:func:`facejax.tissue.forces.spring_forces`,
+    :func:`~facejax.tissue.forces.prism_forces`): the explicit step's hot path."""
+    bone, normal = bone_pose(model, controls)
+    xa = all_nodes(model, state.x, bone)
+    va = jnp.concatenate([state.v, jnp.zeros_like(bone)], axis=0)
+    f = tf.spring_forces(xa, va, model.spring_ij, model.spring_rest, model.spring_k(),
+                         model.damping_time * model.spring_k(), model.biphasic_strain,
+                         model.biphasic_ratio, model.biphasic_width, model.nnode)
+    kappa = model.volume_modulus_ratio * model.layer_modulus[model.prism_layer]
+    f = f + tf.prism_forces(xa, va, model.prism_nodes, model.prism_sign,
+                            model.prism_rest_volume, kappa, model.prism_shear_weights,
+                            model.shear_stiffness(), model.damping_time, model.nnode)
+    body = -jax.grad(body_energy, argnums=1)(model, state.x, controls, bone, normal)
+    return f[: model.nfree] + body - model.mass_damping * model.node_mass[:, None] * state.v
 
 
 def kinetic_energy(model: FaceModel, state: FaceState) -> jax.Array:

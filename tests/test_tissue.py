@@ -124,6 +124,40 @@ def test_forces_are_minus_energy_gradient(model):
     np.testing.assert_allclose(-jax.grad(spring_only)(xa), expected, rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.parametrize("mirror", [False, True])
+def test_fused_tissue_forces_equal_autodiff_and_the_viscous_forces(patch_face, mirror):
+    """The explicit step's fused kernel (total_force: tf.spring_forces + tf.prism_forces with
+    hand-written gradients) against the reference paths: −∇Π by autodiff plus damping_force,
+    on a strained (past the biphasic threshold), moving, jaw-rotated lattice, for both prism
+    orientations (a mirrored face flips ``prism_sign``)."""
+    import dataclasses
+
+    from facejax.face import damping_force, total_force
+
+    face = patch_face
+    if mirror:
+        face = dataclasses.replace(face, vertices=face.vertices * np.array([-1.0, 1.0, 1.0]),
+                                   faces=face.faces[:, ::-1].copy())
+    model = build_face_model(face, dtype=np.float64, with_muscles=False)
+    rng = np.random.default_rng(5)
+    x = model.rest * (1.0 + 0.3 * rng.uniform(-1, 1, (model.nfree, 1))) + \
+        1e-3 * rng.standard_normal(model.rest.shape)
+    v = 0.05 * rng.standard_normal(model.rest.shape)
+    state = FaceState.rest(model).replace(x=jnp.asarray(x), v=jnp.asarray(v))
+    c = Controls.zeros(model).replace(jaw=jnp.asarray(0.1),
+                                      external=jnp.asarray(rng.standard_normal(x.shape)))
+    expected = conservative_force(model, state.x, c) + damping_force(model, state.x, state.v, c)
+    got = total_force(model, state, c)
+    scale = float(jnp.abs(expected).max())
+    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-11 * scale)
+    # The strains reach the stiffened branch, so the biphasic law is exercised.
+    ij = np.asarray(model.spring_ij)
+    free = (ij < model.nfree).all(1)
+    d = x[ij[free, 1]] - x[ij[free, 0]]
+    strain = np.linalg.norm(d, axis=1) / np.asarray(model.spring_rest)[free] - 1.0
+    assert np.any(strain > 0.25) and np.any(strain < -0.1)
+
+
 def test_safe_norm_has_finite_gradient_at_zero():
     g = jax.grad(lambda d: tf.safe_norm(d))(jnp.zeros(3))
     assert np.all(np.isfinite(g))

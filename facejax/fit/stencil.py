@@ -77,9 +77,9 @@ def window_stencil(skin, faces, vertices, pixels,
         g = np.exp(-np.sum((samples[tri] - pixels[v]) ** 2, -1) / (2.0 * sigma_px**2))
         w = np.zeros(nv)
         np.add.at(w, faces[tri].ravel(), (g @ _BARY).ravel())
-        top = np.argsort(-w)[:k]
+        top = np.argsort(-w)[:k]  # fewer than k on a small mesh: the rest keep weight 0
         if not w[top].sum() > 0:
             continue
-        index[i], weight[i] = top, w[top] / w[top].sum()
+        index[i, : len(top)], weight[i, : len(top)] = top, w[top] / w[top].sum()
     offset = skin[vertices] - np.einsum("nk,nkd->nd", weight, skin[index])
     return index, weight, offset

@@ -1,4 +1,5 @@
-"""Tissue energies and forces (jax, traced). Forces are −∇energy except damping, written directly.
+"""Tissue energies and forces (jax, traced). Forces are −∇energy except damping, written directly;
+the explicit step's fused kernels (:func:`spring_forces`, :func:`prism_forces`) spell out both.
 
 All functions take node positions ``x (nnode, 3)`` of every node — free nodes first, then bone —
 and topology/parameter arrays, and are safe at zero spring length (double-``where`` norms).
@@ -32,6 +33,12 @@ def biphasic_energy_density(strain, threshold, ratio, width):
     """
     over = softplus(strain - threshold, width)
     return 0.5 * strain**2 + 0.5 * (ratio - 1.0) * over**2
+
+
+def biphasic_tension(strain, threshold, ratio, width):
+    """dψ/ds of :func:`biphasic_energy_density`: the tension per (k L) of a biphasic spring."""
+    over = softplus(strain - threshold, width)
+    return strain + (ratio - 1.0) * over * jax.nn.sigmoid((strain - threshold) / width)
 
 
 def spring_energy(x, spring_ij, spring_rest, spring_k, threshold, ratio, width):
@@ -156,3 +163,61 @@ def project_out_of_skull(x_free, v_free, bone_point, bone_normal, node_vertex):
     vn = jnp.sum(v_free * n, axis=1)
     v_free = v_free - jnp.where(inside & (vn < 0), vn, 0.0)[:, None] * n
     return x_free, v_free
+
+
+# ----------------------------------------------------------------------------- fused forces
+#
+# The explicit step needs every tissue force at every step: elastic (−∇ of the energies above)
+# and viscous. Autodiff of the energies plus separate viscous forces gathers each element's
+# nodes and scatters onto them twice. The two functions below compute both in one pass per
+# element kind, with the gradients written out; tests/test_tissue.py checks them against
+# autodiff of the energies and against the viscous forces above.
+
+
+def spring_forces(x, v, spring_ij, spring_rest, spring_k, spring_gamma, threshold, ratio,
+                  width, nnode):
+    """(nnode, 3) N: −∇ :func:`spring_energy` plus :func:`spring_damping_force`, in one pass."""
+    i, j = spring_ij[:, 0], spring_ij[:, 1]
+    d = x[j] - x[i]
+    length = safe_norm(d)
+    u = d / jnp.where(length > 0, length, 1.0)[:, None]
+    strain = length / spring_rest - 1.0
+    tension = (spring_k * spring_rest * biphasic_tension(strain, threshold, ratio, width)
+               + spring_gamma * jnp.sum((v[j] - v[i]) * u, axis=1))
+    f = tension[:, None] * u  # on i, toward j when the spring is stretched or lengthening
+    return jax.ops.segment_sum(jnp.concatenate([f, -f]), jnp.concatenate([i, j]), nnode)
+
+
+def prism_forces(x, v, prism_nodes, prism_sign, rest_volume, kappa, shear_weights,
+                 shear_stiffness, damping_time, nnode):
+    """(nnode, 3) N: −∇ (:func:`volume_energy` + :func:`shear_energy`) plus
+    :func:`shear_damping_force`, in one pass, for node positions and velocities ``x``, ``v``
+    (nnode, 3)."""
+    p = prism_corners(x, prism_nodes)
+    zero = jnp.zeros_like(p[0])
+    dvol = [zero] * 6  # ∂(6 Σ tet volumes)/∂ corner
+    total = 0.0
+    for a, b, c, d in PRISM_TETS.tolist():
+        e1, e2, e3 = p[b] - p[a], p[c] - p[a], p[d] - p[a]
+        gb, gc, gd = jnp.cross(e2, e3), jnp.cross(e3, e1), jnp.cross(e1, e2)
+        total = total + jnp.sum(e1 * gb, axis=-1)
+        dvol[b], dvol[c], dvol[d] = dvol[b] + gb, dvol[c] + gc, dvol[d] + gd
+        dvol[a] = dvol[a] - gb - gc - gd
+    volume = -prism_sign * total / 6.0
+    # −∂E/∂V · ∂V/∂x with ∂V/∂x = −sign · dvol / 6
+    pressure = kappa * (volume / rest_volume - 1.0) * prism_sign / 6.0
+    f = stretched_frame(p, shear_weights)
+    g = transverse_shear(f)
+    rate = transverse_shear_increment(f, stretched_frame(prism_corners(v, prism_nodes),
+                                                         shear_weights))
+    G = shear_stiffness
+    e0, e1_ = g[0] + damping_time * rate[0], g[1] + damping_time * rate[1]
+    s0 = rest_volume * (G[:, 0, 0] * e0 + G[:, 0, 1] * e1_)  # V₀ G (γ + τ γ̇)
+    s1 = rest_volume * (G[:, 1, 0] * e0 + G[:, 1, 1] * e1_)
+    # ∂γ_a/∂x_b = w_ab F n + w_nb F t_a
+    on_t = s0[:, None] * f[0] + s1[:, None] * f[1]
+    w = shear_weights
+    nodal = [pressure[:, None] * dvol[b]
+             - ((s0 * w[:, 0, b] + s1 * w[:, 1, b])[:, None] * f[2] + w[:, 2, b, None] * on_t)
+             for b in range(6)]
+    return jax.ops.segment_sum(jnp.concatenate(nodal), prism_nodes.T.reshape(-1), nnode)
