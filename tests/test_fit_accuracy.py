@@ -81,7 +81,7 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
 
 @pytest.mark.slow  # renders, tracks and fits a clip: minutes on 2 cores
 @pytest.mark.parametrize("seed", [4177, pytest.param(7019, marks=pytest.mark.xfail(
-    reason="target not met: measured 0.066 (seed 7019: AU1+AU4+AU9; seed 4177 gives 0.042) "
+    reason="target not met: measured 0.065 (seed 7019: AU1+AU4+AU9; seed 4177 gives 0.050) "
            "with the points fitted as the tracker's window averages (0.110 as single "
            "vertices). What is left is the midline: procerus is split 0.07 / 0.50 right / left "
            "against 0.40 each, and the nose muscles come out low (nasalis 0.16 against 0.37: "

@@ -46,22 +46,44 @@ def test_weights_offset_and_a_zero_window(face_pixels):
 
 
 def test_windows_do_not_reach_across_the_mouth_slit(face_pixels):
-    """At 192 px the mouth is 31 px wide: the path round a mouth corner is within the window's
-    reach (6σ), and only the detour test keeps the other lip out (half the weight without)."""
+    """At 192 px the mouth is 31 px wide, so the path round a mouth corner is within a window's
+    reach (6σ): only the detour test keeps the other lip out of the default points' windows
+    (without it up to 6 % of a lip point's weight comes from the other lip, measured)."""
+    from facejax.vision.track import default_landmark_vertices
+
     face, _ = face_pixels
-    px = np.asarray(project(frontal_camera(192, 192), face.vertices), np.float64)
+    V = face.vertices
+    px = np.asarray(project(frontal_camera(192, 192), V), np.float64)
     lm = face.landmarks
-    upper, lower = lm["ibug62"], lm["ibug66"]  # the inner lip rims, facing across the slit
-    index, weight, _ = window_stencil(face.vertices, face.faces, np.array([upper, lower]), px,
-                                      SIGMA_PX)
-    gap_px = np.linalg.norm(px[upper] - px[lower])
-    assert gap_px < 3 * SIGMA_PX  # close enough in the image that a plain window would mix
-    y = face.vertices[:, 1]
-    slit = 0.5 * (y[upper] + y[lower])
-    support = [index[k][weight[k] > 1e-6] for k in range(2)]
-    assert len(support[0]) > 5 and len(support[1]) > 5
-    assert np.all(y[support[0]] > slit - 1e-4)  # the upper rim's window stays on the upper lip
-    assert np.all(y[support[1]] < slit + 1e-4)
+    pts = np.asarray(default_landmark_vertices(face))
+    y = V[:, 1]
+    slit = 0.5 * (y[lm["ibug62"]] + y[lm["ibug66"]])
+    half = 0.5 * abs(V[lm["ibug54"], 0] - V[lm["ibug48"], 0])
+    front = V[:, 2] > V[lm["ibug62"], 2] - 0.01
+    mouth = (np.abs(V[:, 0]) < half) & (np.abs(y - slit) < 0.02) & front  # the lips
+    index, weight, _ = window_stencil(V, face.faces, pts, px, SIGMA_PX)
+    lips = [k for k, v in enumerate(pts) if mouth[v]]
+    assert len(lips) > 10
+    averaged = 0
+    for k in lips:
+        other = mouth[index[k]] & ((y[index[k]] > slit) != (y[pts[k]] > slit))
+        assert float((weight[k] * other).sum()) == 0.0, pts[k]
+        averaged += int((weight[k] > 1e-6).sum() > 1)
+    assert averaged >= 3  # some lip points are averaged (the rest sit on the rim)
+
+
+def test_points_on_an_open_rim_stay_their_vertex(face_pixels):
+    """The inner lip rims (iBUG 60-67) lie on the mouth slit's edge, where the tracker masks
+    its template: they keep vertex semantics; the outer lip points (48-59) are averaged."""
+    face, px = face_pixels
+    inner = np.asarray(face.ibug68)[60:68]
+    index, weight, offset = window_stencil(face.vertices, face.faces, inner, px, SIGMA_PX)
+    np.testing.assert_array_equal(index[:, 0], inner)
+    np.testing.assert_array_equal(weight[:, 0], 1.0)
+    assert not offset.any()
+    mid_brow = np.array([face.landmarks["ibug19"], face.landmarks["ibug24"]])
+    _, w, _ = window_stencil(face.vertices, face.faces, mid_brow, px, SIGMA_PX)
+    assert np.all(w[:, 0] < 0.5)
 
 
 def test_a_window_reports_the_weighted_mean_of_a_varying_motion(face_pixels):
