@@ -39,25 +39,35 @@ def _patch_face(n: int = 7, radius: float = 0.1, size: float = 0.04, thickness: 
         texture=np.full((4, 4, 3), 200, np.uint8), name="patch")
 
 
-def _jaw_patch_observer():
-    """An :class:`~facejax.fit.observe.Observer` of a 5×5 patch without muscles whose lower
-    half hangs on the jaw (float64, 4 random modes, every vertex a feature): frame fits whose
-    only identifiable control is ``jaw_open``."""
+def _jaw_patch(n: int = 5, nmode: int = 4, seed: int = 0):
+    """(face, model, basis): an n×n patch whose lower half hangs on the jaw, its float64 model
+    without muscles, and a reduced basis of ``nmode`` random orthonormal modes."""
     import dataclasses
 
     import jax.numpy as jnp
 
     from facejax import reduced as R
     from facejax.face import build_face_model
+
+    face = _patch_face(n)
+    face = dataclasses.replace(face, mandible=(face.vertices[:, 1] < 0).astype(float))
+    model = build_face_model(face, with_muscles=False, dtype=np.float64)
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3 * model.nfree, nmode)))
+    rb = R.with_stiffness(model, model.rest, jnp.asarray(q.reshape(model.nfree, 3, nmode)),
+                          jnp.ones(nmode))
+    return face, model, rb
+
+
+def _jaw_patch_observer():
+    """An :class:`~facejax.fit.observe.Observer` of a 5×5 patch without muscles whose lower
+    half hangs on the jaw (float64, 4 random modes, every vertex a feature): frame fits whose
+    only identifiable control is ``jaw_open``."""
+    import jax.numpy as jnp
+
     from facejax.fit.observe import Observer
     from facejax.vision.camera import Camera
 
-    face = _patch_face(5)
-    face = dataclasses.replace(face, mandible=(face.vertices[:, 1] < 0).astype(float))
-    model = build_face_model(face, with_muscles=False, dtype=np.float64)
-    q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(3 * model.nfree, 4)))
-    rb = R.with_stiffness(model, model.rest, jnp.asarray(q.reshape(model.nfree, 3, 4)),
-                          jnp.ones(4))
+    _, model, rb = _jaw_patch()
     cam = Camera(2000.0, 2000.0, 127.5, 127.5, np.eye(3), [0.0, 0.0, 0.3], 256, 256)
     return Observer(model, rb, cam, jnp.arange(model.nvert))
 

@@ -9,14 +9,11 @@ not with the module under test.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from facejax import reduced as R
-from facejax.face import _hinge, build_face_model, rotate_about_axis
+from facejax.face import _hinge, rotate_about_axis
 from facejax.vision import headpose as hp
 from facejax.vision import shape as sh
 from facejax.vision.camera import Camera, posed_camera, project
@@ -24,14 +21,9 @@ from facejax.vision.camera import Camera, posed_camera, project
 
 @pytest.fixture(scope="module")
 def patch():
-    from conftest import _patch_face
+    from conftest import _jaw_patch
 
-    face = _patch_face(7)
-    face = dataclasses.replace(face, mandible=(face.vertices[:, 1] < 0).astype(float))
-    model = build_face_model(face, with_muscles=False, dtype=np.float64)
-    q, _ = np.linalg.qr(np.random.default_rng(1).normal(size=(3 * model.nfree, 6)))
-    rb = R.with_stiffness(model, model.rest, jnp.asarray(q.reshape(model.nfree, 3, 6)),
-                          jnp.ones(6))
+    face, model, rb = _jaw_patch(7, nmode=6, seed=1)
     cam = Camera(2000.0, 2000.0, 255.5, 255.5, np.eye(3), [0.0, 0.0, 0.3], 512, 512)
     return face, model, rb, cam
 

@@ -5,8 +5,8 @@ smile, inner lip rims as the mouth opens, the jaw contour on weak texture. The t
 predicts those points from the others. Nearest neighbours alone do it poorly where the motion
 field is strongly non-uniform (the lips, the jaw), so the prediction starts from the face
 model itself: the reduced basis of :mod:`facejax.reduced` (tissue displacement modes learned
-from the muscle, jaw and lid responses of the full simulator) restricted to the points'
-vertices, carried with the mandible and lids.
+from the muscle, jaw and lid responses of the full simulator) interpolated at the points and
+rotated with the mandible about the jaw hinge (lid motion is left to the modes).
 
 Each frame the tracker fits the head pose, the mode amplitudes ``q`` and the jaw angle to its
 well-tracked points by Gauss–Newton:
@@ -15,7 +15,8 @@ well-tracked points by Gauss–Newton:
 
 with ``K`` the reduced stiffness (the deformation energy is the prior: shapes the tissue makes
 easily cost little), ``E₀`` the energy scale of an expression, and σ the tracking noise in
-pixels. The fitted shape's projection is the prediction for every point.
+pixels, with Huber weights (a mis-tracked anchor pulls linearly). The fitted shape's projection
+is the prediction for every point.
 
 Host-side numpy (float64): the tracker's outer loop is numpy and OpenCV.
 """
