@@ -372,8 +372,9 @@ def total_force(model: FaceModel, state: FaceState, controls: Controls) -> jax.A
     bone, normal = bone_pose(model, controls)
     xa = all_nodes(model, state.x, bone)
     va = jnp.concatenate([state.v, jnp.zeros_like(bone)], axis=0)
-    f = tf.spring_forces(xa, va, model.spring_ij, model.spring_rest, model.spring_k(),
-                         model.damping_time * model.spring_k(), model.biphasic_strain,
+    k = model.spring_k()
+    f = tf.spring_forces(xa, va, model.spring_ij, model.spring_rest, k,
+                         model.damping_time * k, model.biphasic_strain,
                          model.biphasic_ratio, model.biphasic_width, model.nnode)
     kappa = model.volume_modulus_ratio * model.layer_modulus[model.prism_layer]
     f = f + tf.prism_forces(xa, va, model.prism_nodes, model.prism_sign,

@@ -166,6 +166,8 @@ def fit_shape(shape: ShapeModel, camera, uv, weight, fit: ShapeFit, iterations: 
     if use.sum() < 6:
         return fit
     w0 = np.sqrt(weight[use]) / noise_px
+    sub = dataclasses.replace(shape, mean=shape.mean[use], modes=shape.modes[use],
+                              mandible=shape.mandible[use])  # the points in the fit only
     r = shape.rank
     prior = np.zeros((r + 1, r + 1))
     Ls = shape.stiffness_sqrt / np.sqrt(energy)
@@ -173,7 +175,7 @@ def fit_shape(shape: ShapeModel, camera, uv, weight, fit: ShapeFit, iterations: 
     prior[r, r] = 1.0 / jaw_scale**2
     rp, tp, q, jaw = fit.rvec_p.copy(), fit.tvec_p.copy(), fit.q.copy(), float(fit.jaw)
     for _ in range(iterations):
-        X = deform(shape, q, jaw)[use]
+        X = deform(sub, q, jaw)
         p, J = cv2.projectPoints(X, rp, tp, K, None)
         p = p.reshape(-1, 2)
         dist = np.linalg.norm(p - uv[use], axis=1)
@@ -182,7 +184,7 @@ def fit_shape(shape: ShapeModel, camera, uv, weight, fit: ShapeFit, iterations: 
         jpose = J[:, :, :6]  # ∂uv/∂(rvec, tvec)
         R, _ = cv2.Rodrigues(rp.reshape(3, 1))
         jX = np.einsum("nak,kj->naj", J[:, :, 3:6], R)  # ∂uv/∂X = ∂uv/∂t · R
-        jz = np.einsum("naj,njm->nam", jX, _jacobian_points(shape, q, jaw)[use])
+        jz = np.einsum("naj,njm->nam", jX, _jacobian_points(sub, q, jaw))
         A = np.concatenate([jpose, jz], axis=2) * w[:, None, None]
         res = (p - uv[use]) * w[:, None]
         A = A.reshape(-1, A.shape[2])
