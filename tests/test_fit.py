@@ -378,3 +378,18 @@ def test_cold_start_fits_each_frame_as_if_alone():
     np.testing.assert_array_equal(cold.u[1], alone.u[0])
     assert cold.iterations[1] == alone.iterations[0]
     np.testing.assert_allclose(cold.u[:, 35], truth[:, 35], atol=2e-3)
+
+
+def test_pseudo_huber_error_is_quadratic_near_zero_and_linear_far_out():
+    from facejax.fit.frame import pseudo_huber_error
+
+    delta = 0.5
+    err = jnp.asarray([[1e-4, 0.0], [0.0, 3e-4], [30.0, 40.0], [0.0, 0.0]], jnp.float64)
+    cost = jnp.sum(pseudo_huber_error(err, delta) ** 2, axis=1)
+    norm = jnp.linalg.norm(err, axis=1)
+    exact = 2 * delta**2 * (jnp.sqrt(1 + (norm / delta) ** 2) - 1)
+    assert np.allclose(cost, exact, rtol=1e-6, atol=1e-20)  # exact cancels for small |e|
+    assert np.allclose(cost[:2], norm[:2] ** 2, rtol=1e-6)  # least squares for small errors
+    assert float(cost[2]) == pytest.approx(2 * delta * 50.0, rel=0.02)  # linear: 2 δ |e|
+    g = jax.grad(lambda e: jnp.sum(pseudo_huber_error(e, delta) ** 2))(err)
+    assert np.all(np.isfinite(g)) and np.allclose(g[3], 0.0)

@@ -90,6 +90,9 @@ class FitSettings:
     warm_start: bool = True  # each frame starts from the previous answer (else from neutral)
     batch_frames: int = 1
     window_average: bool = True  # tracked points as the tracker's window averages (stencil)
+    # Pseudo-Huber scale of the reprojection error, px (0: least squares): Huber's 95 %-efficient
+    # 1.345 σ for the default tracker's ~0.37 px landmark error.
+    robust_px: float = 0.5
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
@@ -128,12 +131,29 @@ def residual_vector(obs: Observer, s: FitSettings, u, pose, d: FrameData) -> jax
     return residual_at(obs, s, u, pose, equilibrium_q(obs, u, d.q0), d)
 
 
-def data_residual(obs: Observer, u, pose, q, target, weight) -> jax.Array:
+def data_residual(obs: Observer, u, pose, q, target, weight,
+                  robust_px: float = 0.0) -> jax.Array:
     """(2n,) px: the confidence-weighted reprojection error of the face at reduced
-    coordinates ``q``, scaled so that its squared norm is the weighted mean px²."""
-    uv = project_points(obs, pose, points_3d(obs, u, q))
+    coordinates ``q``, scaled so that its squared norm is the weighted mean px².
+
+    With ``robust_px`` = δ > 0 each point's error e is shrunk to the pseudo-Huber cost
+    ``2 δ² (√(1 + (|e|/δ)²) − 1)`` (quadratic below δ, linear above), written as a residual
+    (the square-rooted robust cost of Triggs et al. 2000, §4.3) so every least-squares solver
+    sees it: a point the tracker lost by several px pulls no harder than a few px of error.
+    """
+    err = project_points(obs, pose, points_3d(obs, u, q)) - target
+    if robust_px > 0:
+        err = pseudo_huber_error(err, robust_px)
     w = weight / jnp.maximum(jnp.sum(weight), 1e-12)
-    return ((uv - target) * jnp.sqrt(w)[:, None]).ravel()
+    return (err * jnp.sqrt(w)[:, None]).ravel()
+
+
+def pseudo_huber_error(err: jax.Array, delta: float) -> jax.Array:
+    """(n, 2) the point errors ``err`` (n, 2) scaled so that each one's squared norm is the
+    pseudo-Huber cost ``2 δ² (√(1 + |e|²/δ²) − 1)``: |e|² for |e| ≪ δ, 2 δ |e| for |e| ≫ δ.
+    Smooth, and finite to differentiate at e = 0."""
+    t2 = jnp.sum(err * err, axis=-1) / delta**2
+    return err * jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + t2)))[:, None]
 
 
 def activation_prior(s: FitSettings, u) -> list[jax.Array]:
@@ -145,7 +165,8 @@ def activation_prior(s: FitSettings, u) -> list[jax.Array]:
 def residual_at(obs: Observer, s: FitSettings, u, pose, q, d: FrameData) -> jax.Array:
     """:func:`residual_vector` with the face at reduced coordinates ``q`` (no solve)."""
     pairs = symmetric_pairs()
-    parts = [data_residual(obs, u, pose, q, d.target, d.weight), *activation_prior(s, u)]
+    parts = [data_residual(obs, u, pose, q, d.target, d.weight, s.robust_px),
+             *activation_prior(s, u)]
     if s.symmetry_weight > 0:
         parts.append(jnp.sqrt(s.symmetry_weight) * (u[pairs[:, 0]] - u[pairs[:, 1]]))
     if s.temporal_weight > 0:

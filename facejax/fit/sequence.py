@@ -147,7 +147,7 @@ def sequence_residual(e, obs, dyn, carry0, s: FitSettings, target, weight, poses
     """The stacked residual of the clip: every frame's weighted px error of the rollout of
     ``e`` (nframe, NFIT), then the regularisers (its squared norm is the sequence cost)."""
     qs, us = rollout(obs, dyn, carry0, e)
-    data = jax.vmap(lambda u, q, p, t, w: data_residual(obs, u, p, q, t, w))(
+    data = jax.vmap(lambda u, q, p, t, w: data_residual(obs, u, p, q, t, w, s.robust_px))(
         us, qs, poses, target, weight)
     return jnp.concatenate([data.ravel(), _prior_residual(s, e)])
 
@@ -177,7 +177,7 @@ def sequence_jacobian(e, obs, dyn, carry0, s: FitSettings, target, weight, poses
         du = jnp.concatenate([da, de[nm:]])
         coupling = control_coupling(model, obs.basis, _controls(obs, u), q) @ select
         dq = ainv @ (inertia @ sq + dyn.mass @ sqd / dt - coupling @ du)
-        res = lambda uu, qq: data_residual(obs, uu, pose, qq, tgt, w)  # noqa: E731
+        res = lambda uu, qq: data_residual(obs, uu, pose, qq, tgt, w, s.robust_px)  # noqa: E731
         jac = jax.jacfwd(res)(u, q) @ du + jax.jacfwd(res, argnums=1)(u, q) @ dq
         return (new_state, dq, (dq - sq) / dt, da), (res(u, q), jac)
 
