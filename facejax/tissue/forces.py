@@ -7,6 +7,8 @@ and topology/parameter arrays, and are safe at zero spring length (double-``wher
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -192,32 +194,74 @@ def prism_forces(x, v, prism_nodes, prism_sign, rest_volume, kappa, shear_weight
                  shear_stiffness, damping_time, nnode):
     """(nnode, 3) N: −∇ (:func:`volume_energy` + :func:`shear_energy`) plus
     :func:`shear_damping_force`, in one pass, for node positions and velocities ``x``, ``v``
-    (nnode, 3)."""
-    p = prism_corners(x, prism_nodes)
-    zero = jnp.zeros_like(p[0])
-    dvol = [zero] * 6  # ∂(6 Σ tet volumes)/∂ corner
+    (nnode, 3).
+
+    Written on the x, y, z components as separate (nprism,) arrays (:class:`_Vec`): XLA:CPU
+    then fuses the whole kernel into a few flat, vectorised loops, where (nprism, 3) arrays
+    with their cross products and row sums cost 1.5× more (5.0 → 3.4 ms per call measured on
+    level 1, 2-core CPU).
+    """
+    xv = jnp.concatenate([x, v], axis=1)  # one gather per corner for positions and velocities
+    rows = [xv[prism_nodes[:, k]] for k in range(6)]
+    p = [_Vec(r[:, 0], r[:, 1], r[:, 2]) for r in rows]
+    dp = [_Vec(r[:, 3], r[:, 4], r[:, 5]) for r in rows]
+    dvol = [_Vec(0.0, 0.0, 0.0)] * 6  # ∂(6 Σ tet volumes)/∂ corner
     total = 0.0
     for a, b, c, d in PRISM_TETS.tolist():
         e1, e2, e3 = p[b] - p[a], p[c] - p[a], p[d] - p[a]
-        gb, gc, gd = jnp.cross(e2, e3), jnp.cross(e3, e1), jnp.cross(e1, e2)
-        total = total + jnp.sum(e1 * gb, axis=-1)
+        gb, gc, gd = e2.cross(e3), e3.cross(e1), e1.cross(e2)
+        total = total + e1.dot(gb)
         dvol[b], dvol[c], dvol[d] = dvol[b] + gb, dvol[c] + gc, dvol[d] + gd
         dvol[a] = dvol[a] - gb - gc - gd
     volume = -prism_sign * total / 6.0
     # −∂E/∂V · ∂V/∂x with ∂V/∂x = −sign · dvol / 6
     pressure = kappa * (volume / rest_volume - 1.0) * prism_sign / 6.0
-    f = stretched_frame(p, shear_weights)
-    g = transverse_shear(f)
-    rate = transverse_shear_increment(f, stretched_frame(prism_corners(v, prism_nodes),
-                                                         shear_weights))
+    w = [[shear_weights[:, k, b] for b in range(6)] for k in range(3)]
+    f = [_Vec.sum(p[b] * w[k][b] for b in range(6)) for k in range(3)]  # F t₁, F t₂, F n
+    df = [_Vec.sum(dp[b] * w[k][b] for b in range(6)) for k in range(3)]
     G = shear_stiffness
-    e0, e1_ = g[0] + damping_time * rate[0], g[1] + damping_time * rate[1]
+    # γ + τ γ̇ with γ_a = (F t_a)·(F n)
+    e0 = f[0].dot(f[2]) + damping_time * (df[0].dot(f[2]) + f[0].dot(df[2]))
+    e1_ = f[1].dot(f[2]) + damping_time * (df[1].dot(f[2]) + f[1].dot(df[2]))
     s0 = rest_volume * (G[:, 0, 0] * e0 + G[:, 0, 1] * e1_)  # V₀ G (γ + τ γ̇)
     s1 = rest_volume * (G[:, 1, 0] * e0 + G[:, 1, 1] * e1_)
     # ∂γ_a/∂x_b = w_ab F n + w_nb F t_a
-    on_t = s0[:, None] * f[0] + s1[:, None] * f[1]
-    w = shear_weights
-    nodal = [pressure[:, None] * dvol[b]
-             - ((s0 * w[:, 0, b] + s1 * w[:, 1, b])[:, None] * f[2] + w[:, 2, b, None] * on_t)
+    on_t = f[0] * s0 + f[1] * s1
+    nodal = [(dvol[b] * pressure - f[2] * (s0 * w[0][b] + s1 * w[1][b]) - on_t * w[2][b]).stack()
              for b in range(6)]
     return jax.ops.segment_sum(jnp.concatenate(nodal), prism_nodes.T.reshape(-1), nnode)
+
+
+class _Vec(NamedTuple):
+    """A 3-vector field as its three component arrays (any matching shapes)."""
+
+    x: jax.Array
+    y: jax.Array
+    z: jax.Array
+
+    def __add__(self, o):
+        return _Vec(self.x + o.x, self.y + o.y, self.z + o.z)
+
+    def __sub__(self, o):
+        return _Vec(self.x - o.x, self.y - o.y, self.z - o.z)
+
+    def __mul__(self, s):
+        return _Vec(self.x * s, self.y * s, self.z * s)
+
+    def dot(self, o):
+        return self.x * o.x + self.y * o.y + self.z * o.z
+
+    def cross(self, o):
+        return _Vec(self.y * o.z - self.z * o.y, self.z * o.x - self.x * o.z,
+                    self.x * o.y - self.y * o.x)
+
+    def stack(self) -> jax.Array:
+        return jnp.stack([self.x, self.y, self.z], axis=-1)
+
+    @staticmethod
+    def sum(vecs):
+        vecs = list(vecs)
+        out = vecs[0]
+        for v in vecs[1:]:
+            out = out + v
+        return out
