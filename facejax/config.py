@@ -82,6 +82,7 @@ default)::
     tol = 1e-08                         # implicit: Newton update tolerance, m
     cg_rtol = 0.01                      # implicit: relative CG tolerance
     cg_max_steps = 60                   # implicit: CG iterations per Newton step
+    hessian = "assembled"               # Newton matrix: assembled (block-sparse) or autodiff
     equilibrium_newton_steps = 20       # equilibrium: Newton iterations
     equilibrium_tol = 1e-09             # equilibrium: Newton update tolerance, m
     equilibrium_cg_rtol = 1e-05         # equilibrium: relative CG tolerance
@@ -149,7 +150,7 @@ default)::
     warm_start = true               # start each frame from the previous frame's solution
     batch_frames = 1                # frames solved together with vmap
     window_average = true           # tracked points as the tracker's window averages
-    robust_px = 0.5                 # pseudo-Huber scale of the reprojection error, px (0: off)
+    robust_px = 0.0                 # pseudo-Huber scale of the reprojection error, px (0: off)
     # level = <none>                # Loop level used inside the fit (none: face.level)
     # transducer = <none>           # trained transducer folder (method transducer, hybrid)
 
@@ -633,6 +634,8 @@ class IntegratorConfig(Section):
     tol: float = _f(1e-8, "implicit: Newton update tolerance, m", POSITIVE)
     cg_rtol: float = _f(1e-2, "implicit: relative CG tolerance", FRACTION)
     cg_max_steps: int = _f(60, "implicit: CG iterations per Newton step", Interval(1, 10**6))
+    hessian: Literal["assembled", "autodiff"] = _f(
+        "assembled", "Newton matrix: assembled (block-sparse) or autodiff")
     equilibrium_newton_steps: int = _f(20, "equilibrium: Newton iterations", Interval(1, 1000))
     equilibrium_tol: float = _f(1e-9, "equilibrium: Newton update tolerance, m", POSITIVE)
     equilibrium_cg_rtol: float = _f(1e-5, "equilibrium: relative CG tolerance", FRACTION)
@@ -646,7 +649,8 @@ class IntegratorConfig(Section):
 
         return make_integrator(model, self.kind, fps, self.substeps,
                                newton_steps=self.newton_steps, tol=self.tol,
-                               cg_rtol=self.cg_rtol, cg_max_steps=self.cg_max_steps)
+                               cg_rtol=self.cg_rtol, cg_max_steps=self.cg_max_steps,
+                               hessian=self.hessian)
 
     def equilibrium_solver(self):
         """The :class:`~facejax.integrate.EquilibriumSolver` of this section."""
@@ -654,7 +658,8 @@ class IntegratorConfig(Section):
 
         return EquilibriumSolver(newton_steps=self.equilibrium_newton_steps,
                                  tol=self.equilibrium_tol, cg_rtol=self.equilibrium_cg_rtol,
-                                 cg_max_steps=self.equilibrium_cg_max_steps)
+                                 cg_max_steps=self.equilibrium_cg_max_steps,
+                                 hessian=self.hessian)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -801,7 +806,7 @@ class FitConfig(Section):
     warm_start: bool = _f(True, "start each frame from the previous frame's solution")
     batch_frames: int = _f(1, "frames solved together with vmap", Interval(1, 1 << 16))
     window_average: bool = _f(True, "tracked points as the tracker's window averages")
-    robust_px: float = _f(0.5, "pseudo-Huber scale of the reprojection error, px (0: off)",
+    robust_px: float = _f(0.0, "pseudo-Huber scale of the reprojection error, px (0: off)",
                           NONNEGATIVE)
     level: int | None = _f(None, "Loop level used inside the fit (none: face.level)",
                            Interval(MIN_LEVEL, MAX_LEVEL))

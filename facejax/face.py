@@ -26,6 +26,7 @@ from facejax.tissue.lattice import (
     build_lattice,
     vertex_coloring,
 )
+from facejax.tissue.sparse import HessianPattern, hessian_pattern
 
 LID_STIFFNESS_RATIO = 10.0  # closing-lid pull relative to a node's spring stiffness
 
@@ -73,6 +74,8 @@ class FaceModel(eqx.Module):
     tau_activation: jax.Array  # (2,) s, activation / deactivation time constants
     # preconditioner data: rest Hessian blocks of each tissue column (not a physical parameter)
     column_stiffness: jax.Array  # (nvert, 3 * nlayer, 3 * nlayer) N/m
+    # the sparsity pattern of the assembled Hessian (facejax.stiffness.potential_hessian)
+    hessian: HessianPattern | None = None
 
     @property
     def nlayer(self) -> int:
@@ -194,6 +197,7 @@ def build_face_model(face: FaceMesh, params: TissueParams = TissueParams(),
         muscles=(build_muscles(face, lat.rest[:nfree], nfree // nv, dtype, fmax_scale)
                  if with_muscles else no_muscles(dtype)),
         lid_shift=f(lid), lid_k=f(lid_k), tau_activation=f(tau_activation),
+        hessian=hessian_pattern(lat.spring_ij, lat.prism_nodes, nfree),
     )
     blocks = column_hessian_blocks(model, vertex_coloring(face.faces, nv))
     return eqx.tree_at(lambda m: m.column_stiffness, model, blocks)

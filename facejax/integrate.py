@@ -4,9 +4,12 @@ Integrators are small immutable objects with ``step(model, state, controls) -> s
 configs pick them by name (:data:`INTEGRATORS`). ``simulate`` and ``equilibrium`` are the jitted
 user-facing entry points (and ``stable_time_step``'s power iteration, on the host side).
 
-Implicit solves are matrix-free Newton–Krylov: Newton iterations whose linear systems (with the
-Hessian of an energy, symmetric positive definite near a stable state) are solved by conjugate
-gradients on Hessian–vector products, preconditioned by each tissue column's rest Hessian block.
+Implicit solves are Newton–Krylov: Newton iterations whose linear systems (with the Hessian of
+an energy, symmetric positive definite near a stable state) are solved by conjugate gradients,
+preconditioned by each tissue column's rest Hessian block. The Hessian is assembled once per
+Newton step as a block-sparse matrix (:mod:`facejax.stiffness`, :mod:`facejax.tissue.sparse`),
+so a CG iteration costs one sparse product (~2 ms on level 1) instead of an autodiff
+Hessian–vector product (~18 ms); ``hessian = "autodiff"`` keeps the matrix-free products.
 Gradients flow through the solves by the implicit function theorem (a ``custom_jvp`` whose
 tangent is one CG solve with the Hessian at the solution, transposable for reverse mode), not
 through the iterations.
@@ -40,7 +43,9 @@ from facejax.face import (
     potential_energy,
     total_force,
 )
+from facejax.stiffness import incremental_hessian, potential_hessian
 from facejax.tissue import forces as tf
+from facejax.tissue.sparse import block_matvec
 
 
 class ExplicitEuler(eqx.Module):
@@ -76,10 +81,16 @@ class ImplicitEuler(eqx.Module):
     tol: float = 1e-8  # m, on the Newton update
     cg_rtol: float = 1e-3
     cg_max_steps: int = 100
+    hessian: str = "assembled"  # assembled (once per Newton step) | autodiff (HVP per CG step)
 
     def step(self, model: FaceModel, state: FaceState, controls: Controls) -> FaceState:
         dt = self.dt
         state, controls = advance_activation(model, state, controls, dt)
+
+        def hessian(x, args):
+            model, state, controls = args
+            return incremental_hessian(model, x, controls, state.x, dt)
+
         # Hessian of the incremental potential ≈ (1/dt² + α/dt) M + (1 + τ/dt) K.
         # Start Newton from the state carried rigidly with any jaw / lid motion of this step (the
         # inertial prediction x + dt v would count that motion twice: it is already in v; measured
@@ -87,7 +98,7 @@ class ImplicitEuler(eqx.Module):
         start = carry_with_bone(model, state, controls)
         x = _minimise(partial(_incremental_potential, dt=dt), start,
                       (1.0 / dt + model.mass_damping) / dt, 1.0 + model.damping_time / dt,
-                      (model, state, controls), self)
+                      (model, state, controls), self, hessian=hessian)
         v = (x - state.x) / dt
         return enforce_skull(model, state.replace(x=x, v=v, t=state.t + dt), controls)
 
@@ -124,13 +135,20 @@ def _incremental_potential(x, args, dt):
 INTEGRATORS = {"explicit": ExplicitEuler, "implicit": ImplicitEuler}
 
 
-def _minimise(energy, x0, mass_weight, stiffness_weight, args, opts, coarse=None) -> jax.Array:
+def _minimise(energy, x0, mass_weight, stiffness_weight, args, opts, coarse=None,
+              hessian=None) -> jax.Array:
     """argmin energy(x, args) near x0 by Newton–CG, block-Jacobi preconditioned.
 
     ``energy`` must read every traced value from ``args`` (it is differentiated implicitly).
     The preconditioner is the inverse of each tissue column's block of
     ``mass_weight · M + stiffness_weight · K_rest`` (``FaceModel.column_stiffness``), plus the
     coarse correction of ``coarse = (Φ (nfree, 3, r), (ΦᵀHΦ)⁻¹ (r, r))`` when given.
+    ``hessian(x, args)``, the energy's Hessian in the model's block-sparse pattern
+    (:mod:`facejax.tissue.sparse`), is assembled once per Newton step and its products
+    replace autodiff's Hessian–vector products when ``opts.hessian == "assembled"`` and the
+    model has a pattern. (Once per time step, a modified Newton method, saved little and let a
+    strong push into the skull diverge: the contact stiffness it meets is not in the first
+    matrix.)
     """
     model = args[0]
     nl, nv = model.nlayer, model.nvert
@@ -145,8 +163,17 @@ def _minimise(energy, x0, mass_weight, stiffness_weight, args, opts, coarse=None
         args, x0 = full
         return energy(x0 + y, args)
 
+    operator = None
+    if hessian is not None and opts.hessian == "assembled" and model.hessian is not None:
+        def operator(y, full):
+            args, x0 = full  # (not the enclosing ones: this runs in the tangent's trace too)
+            blocks = jax.lax.stop_gradient(hessian(x0 + y, args))
+            return partial(block_matvec, args[0].hessian.cols, blocks)
+    elif opts.hessian not in ("assembled", "autodiff"):
+        raise FacejaxError(f"hessian: expected 'assembled' or 'autodiff', got {opts.hessian!r}")
+
     y = _implicit_root(jax.grad(merit), (args, x0), jnp.zeros_like(x0), solver_data, opts,
-                       merit=merit)
+                       merit=merit, operator=operator)
     return x0 + y
 
 
@@ -177,7 +204,7 @@ def _cg(matvec, b, precond, rtol, maxiter):
                                       M=partial(_two_level_precondition, precond))[0]
 
 
-def _implicit_root(residual, args, y0, solver_data, opts, merit=None):
+def _implicit_root(residual, args, y0, solver_data, opts, merit=None, operator=None):
     """Root of ``residual(y, args)`` by Newton–CG, differentiable by the implicit function theorem.
 
     ``solver_data = (precond, tol)`` carries the preconditioner and the stopping size of
@@ -189,7 +216,14 @@ def _implicit_root(residual, args, y0, solver_data, opts, merit=None):
     ``merit(y, args)``, when given, is the energy whose gradient ``residual`` is: each Newton
     update is then halved (up to ``_MAX_HALVINGS`` times) until it does not raise the energy, so
     large loads (a fully activated muscle from rest) converge instead of overshooting.
+    ``operator(y, args)``, when given, returns the Jacobian's linear map at ``y`` (an assembled
+    matrix's product) in place of autodiff's linearization of ``residual``.
     """
+
+    def linear_map(y, args):
+        if operator is None:
+            return jax.linearize(lambda z: residual(z, args), y)[1]
+        return operator(y, args)
 
     @jax.custom_jvp
     def root(args, y0, solver_data):
@@ -201,8 +235,8 @@ def _implicit_root(residual, args, y0, solver_data, opts, merit=None):
 
         def body(carry):
             y, step, _ = carry
-            r, jvp = jax.linearize(lambda z: residual(z, args), y)
-            dy = _cg(jvp, r, precond, opts.cg_rtol, opts.cg_max_steps)
+            r = residual(y, args)
+            dy = _cg(linear_map(y, args), r, precond, opts.cg_rtol, opts.cg_max_steps)
             if merit is not None:
                 dy = backtrack(lambda z: merit(z, args), y, dy)
             return y - dy, step + 1, jnp.max(jnp.abs(dy))
@@ -218,8 +252,7 @@ def _implicit_root(residual, args, y0, solver_data, opts, merit=None):
         y = root(args, y0, solver_data)
         _, rhs = jax.jvp(lambda a: residual(y, a), (args,), (dargs,))
 
-        def matvec(t):
-            return jax.jvp(lambda z: residual(z, args), (y,), (t,))[1]
+        matvec = linear_map(y, args)
 
         def solve(mv, b):
             return _cg(mv, b, solver_data[0], opts.cg_rtol, 4 * opts.cg_max_steps)
@@ -257,6 +290,7 @@ class EquilibriumSolver(eqx.Module):
     tol: float = 1e-9  # m
     cg_rtol: float = 1e-5
     cg_max_steps: int = 500
+    hessian: str = "assembled"  # assembled (once per Newton step) | autodiff (HVP per CG step)
 
 
 DEFAULT_EQUILIBRIUM = EquilibriumSolver()
@@ -289,7 +323,11 @@ def equilibrium(
         model, controls = args
         return potential_energy(model, x, controls)
 
-    x = _minimise(energy, x0, 0.0, 1.0, (model, controls), solver, coarse)
+    def hessian(x, args):
+        model, controls = args
+        return potential_hessian(model, x, controls)
+
+    x = _minimise(energy, x0, 0.0, 1.0, (model, controls), solver, coarse, hessian=hessian)
     state = FaceState(x=x, v=jnp.zeros_like(x), t=jnp.zeros((), x.dtype),
                       a=jnp.clip(controls.activation, 0.0, 1.0), pose=jnp.zeros(3, x.dtype))
     return enforce_skull(model, state, controls)

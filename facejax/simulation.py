@@ -55,7 +55,7 @@ def neutral_state(model: FaceModel, solver: EquilibriumSolver | None = None) -> 
 
 def make_integrator(model: FaceModel, name: str, fps: float, substeps: int = 1,
                     newton_steps: int = 3, tol: float = 1e-8, cg_rtol: float = 1e-2,
-                    cg_max_steps: int = 60):
+                    cg_max_steps: int = 60, hessian: str = "assembled"):
     """(integrator, substeps) for frame rate ``fps``: implicit Euler at the frame step split
     into ``substeps``, or explicit Euler at the largest stable step that divides the frame
     evenly (at least ``substeps`` of them). The Newton/CG options are the implicit one's."""
@@ -64,7 +64,8 @@ def make_integrator(model: FaceModel, name: str, fps: float, substeps: int = 1,
         # Inexact Newton: a 1e-2 CG tolerance and three Newton steps move the skin within 2 µm
         # of a tight solve (measured on a smile at 30 fps) in half the time of the defaults.
         return ImplicitEuler(frame_dt / substeps, newton_steps=newton_steps, tol=tol,
-                             cg_rtol=cg_rtol, cg_max_steps=cg_max_steps), substeps
+                             cg_rtol=cg_rtol, cg_max_steps=cg_max_steps,
+                             hessian=hessian), substeps
     if name == "explicit":
         sub = max(substeps, math.ceil(frame_dt / stable_time_step(model)))
         return ExplicitEuler(frame_dt / sub), sub

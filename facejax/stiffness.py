@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from facejax.face import Controls, FaceModel, all_nodes, bone_pose, muscle_anchors
 from facejax.muscles.facial import force_length_integral
 from facejax.tissue import forces as tf
+from facejax.tissue.sparse import assemble
 
 
 def _prism_volume_local(p: jax.Array) -> jax.Array:
@@ -63,9 +64,10 @@ def _prism_hessians(model: FaceModel, xa: jax.Array) -> jax.Array:
     return volume + _shear_hessians(model, p)
 
 
-def _shear_hessians(model: FaceModel, p: jax.Array) -> jax.Array:
+def _shear_hessians(model: FaceModel, p: jax.Array, curvature: bool = True) -> jax.Array:
     """(nprism, 18, 18) N/m: Hessian of each prism's transverse-shear term ½ V₀ γᵀ G γ,
-    ``p (nprism, 18)`` its node coordinates.
+    ``p (nprism, 18)`` its node coordinates (without ``curvature``: its Gauss–Newton part
+    V₀ ∇γᵀ G ∇γ alone).
 
     With f_k = Σ_b w_kb x_b and γ_a = f_a · f_n, ∂γ_a/∂x_b = w_ab f_n + w_nb f_a and
     ∂²γ_a/∂x_b∂x_c = (w_ab w_nc + w_nb w_ac) I₃, so the Hessian is
@@ -79,9 +81,12 @@ def _shear_hessians(model: FaceModel, p: jax.Array) -> jax.Array:
     g = model.shear_stiffness()
     v0 = model.prism_rest_volume[:, None, None]
     stress = jnp.einsum("pab,pb->pa", g, gamma)
+    gauss_newton = jnp.einsum("pai,pab,pbj->pij", grad, g, grad)
+    if not curvature:
+        return v0 * gauss_newton
     coupling = jnp.einsum("pa,pab,pc->pbc", stress, w[:, :2], w[:, 2])  # Σ_a σ_a w_a w_nᵀ
-    curvature = jnp.kron(coupling + jnp.swapaxes(coupling, 1, 2), jnp.eye(3, dtype=p.dtype))
-    return v0 * (jnp.einsum("pai,pab,pbj->pij", grad, g, grad) + curvature)
+    bend = jnp.kron(coupling + jnp.swapaxes(coupling, 1, 2), jnp.eye(3, dtype=p.dtype))
+    return v0 * (gauss_newton + bend)
 
 
 def _fibre_hessians(model: FaceModel, x: jax.Array, controls: Controls) -> jax.Array:
@@ -140,3 +145,46 @@ def projected_hessian(model: FaceModel, x: jax.Array, controls: Controls,
     kj = kj + lid[:, None, None] * jf
     h = jf.reshape(-1, r).T @ kj.reshape(-1, r)
     return 0.5 * (h + h.T)
+
+
+# ----------------------------------------------------------------------------- the full Hessian
+
+
+def node_hessians(model: FaceModel, x: jax.Array, controls: Controls, bone, normal) -> jax.Array:
+    """(nfree, 3, 3) N/m: the per-node terms of ∂²Π/∂x² — muscle fibres, skull contact and the
+    closing lids."""
+    mu = model.muscles
+    h = _contact_hessians(model, x, bone, normal)
+    h = h.at[mu.node].add(_fibre_hessians(model, x, controls))
+    lid = jnp.einsum("e,en->n", controls.eyelid, model.lid_k)
+    return h + lid[:, None, None] * jnp.eye(3, dtype=x.dtype)
+
+
+def potential_hessian(model: FaceModel, x: jax.Array, controls: Controls) -> jax.Array:
+    """(nfree, 3, 3K) N/m: ∂²Π/∂x² of :func:`facejax.face.potential_energy` at ``x``
+    (nfree, 3), assembled in ``model.hessian``'s pattern. Exact up to rounding."""
+    bone, normal = bone_pose(model, controls)
+    xa = all_nodes(model, x, bone)
+    return assemble(model.hessian, _spring_hessians(model, xa), _prism_hessians(model, xa),
+                    node_hessians(model, x, controls, bone, normal))
+
+
+def incremental_hessian(model: FaceModel, x: jax.Array, controls: Controls, x_start: jax.Array,
+                        dt: float) -> jax.Array:
+    """(nfree, 3, 3K) N/m: the Hessian of backward Euler's incremental potential
+    (:func:`facejax.integrate.ImplicitEuler`) at ``x`` for a step of ``dt`` seconds from
+    ``x_start``: (1/dt² + α/dt) M + ∂²Π/∂x² + the damping's dissipation (the springs'
+    γ u uᵀ / dt and the prisms' τ V₀ ∇γᵀ G ∇γ / dt, directions frozen at ``x_start``)."""
+    bone, normal = bone_pose(model, controls)
+    xa = all_nodes(model, x, bone)
+    xs = all_nodes(model, x_start, bone)
+    d = xs[model.spring_ij[:, 1]] - xs[model.spring_ij[:, 0]]
+    u = d / jnp.maximum(tf.safe_norm(d), 1e-12)[:, None]
+    gamma = model.damping_time * model.spring_k() / dt
+    springs = _spring_hessians(model, xa) + gamma[:, None, None] * u[:, :, None] * u[:, None, :]
+    prisms = _prism_hessians(model, xa) + (model.damping_time / dt) * _shear_hessians(
+        model, xs[model.prism_nodes].reshape(-1, 18), curvature=False)
+    mass = (1.0 / dt + model.mass_damping) / dt * model.node_mass
+    nodes = (node_hessians(model, x, controls, bone, normal)
+             + mass[:, None, None] * jnp.eye(3, dtype=x.dtype))
+    return assemble(model.hessian, springs, prisms, nodes)

@@ -321,12 +321,13 @@ def test_fit_solver_names_agree_with_the_config_schema():
     assert tuple(SOLVERS) == tuple(FIT_SOLVERS)
 
 
-@pytest.mark.parametrize("window_px", [0.0, 8.0])
+@pytest.mark.parametrize(("window_px", "robust_px"), [(0.0, 0.0), (8.0, 0.0), (0.0, 2.0)])
 def test_frame_cost_pose_gradient_matches_finite_differences_on_the_patch(patch_model,
-                                                                          window_px):
+                                                                          window_px, robust_px):
     """The observation and frame cost differentiated with respect to the head pose (fast: the
-    patch has no muscles, so the pose is what moves its points), with the points as vertices
-    and as a tracker's window averages (:func:`facejax.fit.observe.with_window`)."""
+    patch has no muscles, so the pose is what moves its points), with the points as vertices,
+    as a tracker's window averages (:func:`facejax.fit.observe.with_window`) and with the
+    robust (pseudo-Huber) error."""
     from conftest import _patch_face
 
     from facejax.fit.frame import FitSettings, FrameData, residual_vector
@@ -343,7 +344,7 @@ def test_frame_cost_pose_gradient_matches_finite_differences_on_the_patch(patch_
     target = jnp.asarray(rng.uniform(100, 150, (patch_model.nvert, 2)))
     d = FrameData(target, jnp.ones(patch_model.nvert), jnp.zeros(NFIT), jnp.zeros(6),
                   jnp.zeros(rb.rank))
-    s = FitSettings()
+    s = FitSettings(robust_px=robust_px)
     u = jnp.full(NFIT, 0.1)
 
     def cost(pose):

@@ -82,3 +82,61 @@ def test_explicit_equilibrium_jacobian_matches_finite_differences(model, face):
         e = jnp.zeros(NFIT).at[k].set(h)
         fd = (solve(obs, u + e, q) - solve(obs, u - e, q)) / (2 * h)
         assert np.max(np.abs(dq_du[:, k] - fd)) < 1e-5 * np.max(np.abs(fd)) + 1e-12
+
+
+def test_block_sparse_hessians_match_autodiff(model):
+    """The assembled lattice Hessians (the implicit solvers' CG operators) against autodiff's
+    Hessian–vector products: of Π with muscles, jaw, lids and contact active, and of backward
+    Euler's incremental potential (mass, damping with frozen directions)."""
+    from facejax.face import FaceState
+    from facejax.integrate import _incremental_potential
+    from facejax.stiffness import incremental_hessian, potential_hessian
+    from facejax.tissue.sparse import block_matvec
+
+    rb = _random_basis(model, 5, 0)
+    c = face_controls(model, jnp.asarray(_controls(1)))
+    x = R.positions(model, rb, c, jnp.asarray(np.random.default_rng(2).normal(size=5)) * 0.3)
+    rng = np.random.default_rng(3)
+    p = jnp.asarray(rng.normal(size=x.shape))
+    cols = model.hessian.cols
+
+    hvp = jax.jvp(lambda z: jax.grad(R.potential_energy, 1)(model, z, c), (x,), (p,))[1]
+    got = block_matvec(cols, jax.jit(potential_hessian)(model, x, c), p)
+    assert np.max(np.abs(got - hvp)) < 1e-9 * np.max(np.abs(hvp))
+
+    dt = 1 / 30
+    x_start = x + 1e-4 * jnp.asarray(rng.normal(size=x.shape))
+    state = FaceState.rest(model).replace(x=x_start)
+    hvp = jax.jvp(lambda z: jax.grad(_incremental_potential)(z, (model, state, c), dt),
+                  (x,), (p,))[1]
+    got = block_matvec(cols, jax.jit(incremental_hessian, static_argnums=4)(model, x, c,
+                                                                            x_start, dt), p)
+    assert np.max(np.abs(got - hvp)) < 1e-9 * np.max(np.abs(hvp))
+
+
+def test_hessian_pattern_slots_cover_every_element_block():
+    """Every spring and prism block of a small lattice lands in its own row's slot for its
+    column node, and blocks that touch a bone node go to the dump slot."""
+    from facejax.tissue.sparse import hessian_pattern
+
+    ij = np.array([[0, 1], [1, 2], [2, 3], [0, 4]])  # node 4 is bone
+    prisms = np.array([[0, 1, 2, 3, 4, 1]])
+    pat = hessian_pattern(ij, prisms, nfree=4)
+    cols = np.asarray(pat.cols)
+    width = cols.shape[1]
+    dump = 4 * width
+
+    def slot_of(r, c):
+        return r * width + int(np.flatnonzero(cols[r] == c)[0])
+
+    ss = np.asarray(pat.spring_slots)
+    for s, (i, j) in enumerate(ij):
+        expect = [(i, i), (j, j), (i, j), (j, i)]
+        for k, (r, c) in enumerate(expect):
+            assert ss[s, k] == (dump if max(r, c) >= 4 else slot_of(r, c))
+    ps = np.asarray(pat.prism_slots).reshape(6, 6)
+    for a in range(6):
+        for b in range(6):
+            r, c = prisms[0, a], prisms[0, b]
+            assert ps[a, b] == (dump if max(r, c) >= 4 else slot_of(r, c))
+    assert [int(d) for d in np.asarray(pat.diag)] == [slot_of(r, r) for r in range(4)]

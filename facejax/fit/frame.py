@@ -90,9 +90,10 @@ class FitSettings:
     warm_start: bool = True  # each frame starts from the previous answer (else from neutral)
     batch_frames: int = 1
     window_average: bool = True  # tracked points as the tracker's window averages (stencil)
-    # Pseudo-Huber scale of the reprojection error, px (0: least squares): Huber's 95 %-efficient
-    # 1.345 σ for the default tracker's ~0.37 px landmark error.
-    robust_px: float = 0.5
+    # Pseudo-Huber scale of the reprojection error, px (0: least squares). Off by default: on
+    # the synthetic clips it changed the tracked RMSE by ±0.002 and slows Gauss–Newton from far
+    # starts (a cold start 0.08 rad from the jaw's answer needed more than 4 steps).
+    robust_px: float = 0.0
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
