@@ -1,11 +1,14 @@
-"""The face's stiffness in a subspace, assembled element by element: Jᵀ (∂²Π/∂x²) J.
+"""The face's stiffness assembled element by element: in a subspace, Jᵀ (∂²Π/∂x²) J, and in
+full, as the block-sparse matrices of the implicit solvers' Newton steps.
 
 The reduced Hessian of :func:`facejax.reduced.reduced_energy` by forward-over-reverse autodiff
 costs r Hessian–vector products of the whole lattice (~250 ms on level 0, r = 84, 2-core CPU).
 Here every energy term's small local Hessian (3×3 per spring, fibre and contact node, 18×18 per
 prism for volume and transverse shear) is formed directly, applied to its nodes' rows of the
 subspace Jacobian J = ∂x/∂q and scattered onto the nodes, and one dense product Jᵀ (K J)
-finishes it (~80 ms).
+finishes it (~80 ms). The same local Hessians scattered into the lattice's block-sparse
+pattern (:mod:`facejax.tissue.sparse`) give ∂²Π/∂x² (:func:`potential_hessian`) and backward
+Euler's step Hessian (:func:`incremental_hessian`), ~0.12 s on level 1.
 
 The local energies are the formulas of :func:`facejax.face.potential_energy`'s terms, built from
 the same density functions; ``tests/test_stiffness.py`` checks the assembly against autodiff's
@@ -137,12 +140,7 @@ def projected_hessian(model: FaceModel, x: jax.Array, controls: Controls,
     kj = kj + jax.ops.segment_sum(wp, nodes.reshape(-1), model.nnode)
     kj = kj[: model.nfree]
 
-    mu = model.muscles
-    wm = jnp.einsum("eab,ebr->ear", _fibre_hessians(model, x, controls), jf[mu.node])
-    kj = kj.at[mu.node].add(wm)
-    kj = kj + jnp.einsum("nab,nbr->nar", _contact_hessians(model, x, bone, normal), jf)
-    lid = jnp.einsum("e,en->n", controls.eyelid, model.lid_k)  # the lids' pull, N/m per node
-    kj = kj + lid[:, None, None] * jf
+    kj = kj + jnp.einsum("nab,nbr->nar", node_hessians(model, x, controls, bone, normal), jf)
     h = jf.reshape(-1, r).T @ kj.reshape(-1, r)
     return 0.5 * (h + h.T)
 
@@ -156,7 +154,7 @@ def node_hessians(model: FaceModel, x: jax.Array, controls: Controls, bone, norm
     mu = model.muscles
     h = _contact_hessians(model, x, bone, normal)
     h = h.at[mu.node].add(_fibre_hessians(model, x, controls))
-    lid = jnp.einsum("e,en->n", controls.eyelid, model.lid_k)
+    lid = jnp.einsum("e,en->n", controls.eyelid, model.lid_k)  # the lids' pull, N/m per node
     return h + lid[:, None, None] * jnp.eye(3, dtype=x.dtype)
 
 
