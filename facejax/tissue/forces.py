@@ -198,8 +198,8 @@ def prism_forces(x, v, prism_nodes, prism_sign, rest_volume, kappa, shear_weight
 
     Written on the x, y, z components as separate (nprism,) arrays (:class:`_Vec`): XLA:CPU
     then fuses the whole kernel into a few flat, vectorised loops, where (nprism, 3) arrays
-    with their cross products and row sums cost 1.5× more (5.0 → 3.4 ms per call measured on
-    level 1, 2-core CPU).
+    with their cross products and row sums cost 1.6× more (5.0 against 3.1 ms per call,
+    measured on level 1, 2-core CPU).
     """
     xv = jnp.concatenate([x, v], axis=1)  # one gather per corner for positions and velocities
     rows = [xv[prism_nodes[:, k]] for k in range(6)]
