@@ -57,6 +57,7 @@ def window_stencil(skin, faces, vertices, pixels,
     """
     from scipy.sparse.csgraph import dijkstra
 
+    from facejax.mesh.landmarks import boundary_edges
     from facejax.vision.track import mesh_graph
 
     skin = np.asarray(skin, np.float64)
@@ -75,10 +76,8 @@ def window_stencil(skin, faces, vertices, pixels,
     reach = dijkstra(mesh_graph(np.where(np.isfinite(pixels), pixels, 1e9), faces),
                      indices=vertices, limit=REACH_SIGMAS * sigma_px)
     samples = np.einsum("sc,fck->fsk", _BARY, pixels[faces])  # (f, s, 2)
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
-    uniq, count = np.unique(edges, axis=0, return_counts=True)
     rim = np.zeros(nv, bool)
-    rim[uniq[count == 1].ravel()] = True  # the mesh's open edges: lips, lids, the outline
+    rim[boundary_edges(faces).ravel()] = True  # the mesh's open edges: lips, lids, the outline
     for i, v in enumerate(vertices):
         if np.any(rim & (reach[i] <= RIM_SIGMAS * sigma_px)):
             continue  # at an opening the tracker's template is masked: the vertex itself

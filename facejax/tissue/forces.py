@@ -7,6 +7,8 @@ and topology/parameter arrays, and are safe at zero spring length (double-``wher
 
 from __future__ import annotations
 
+import functools
+import operator
 from typing import NamedTuple
 
 import jax
@@ -260,8 +262,4 @@ class _Vec(NamedTuple):
 
     @staticmethod
     def sum(vecs):
-        vecs = list(vecs)
-        out = vecs[0]
-        for v in vecs[1:]:
-            out = out + v
-        return out
+        return functools.reduce(operator.add, vecs)

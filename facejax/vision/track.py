@@ -291,9 +291,9 @@ def _generic_base(face):
 
 
 def _boundary_vertices(faces: np.ndarray) -> np.ndarray:
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, count = np.unique(e, axis=0, return_counts=True)
-    return np.unique(uniq[count == 1])
+    from facejax.mesh.landmarks import boundary_edges
+
+    return np.unique(boundary_edges(faces))
 
 
 def skin_points(face, n: int = DEFAULT_SKIN_POINTS) -> np.ndarray:
