@@ -75,7 +75,7 @@ default)::
 
     # Time integration and the quasi-static solve (facejax.integrate).
     [integrator]
-    kind = "implicit"                   # explicit (symplectic Euler) or implicit (backward Euler)
+    kind = "implicit"                   # explicit, implicit (backward Euler) or reduced (subspace)
     substeps = 1                        # steps per frame (explicit: at least the stable count)
     dtype = "float32"                   # float precision of the simulation
     newton_steps = 3                    # implicit: Newton iterations per step
@@ -83,6 +83,7 @@ default)::
     cg_rtol = 0.01                      # implicit: relative CG tolerance
     cg_max_steps = 60                   # implicit: CG iterations per Newton step
     hessian = "assembled"               # Newton matrix: assembled (block-sparse) or autodiff
+    reduced_iterations = 1              # reduced: Newton iterations per step
     equilibrium_newton_steps = 20       # equilibrium: Newton iterations
     equilibrium_tol = 1e-09             # equilibrium: Newton update tolerance, m
     equilibrium_cg_rtol = 1e-05         # equilibrium: relative CG tolerance
@@ -625,8 +626,8 @@ class IntegratorConfig(Section):
     """Time integration and the quasi-static solve (facejax.integrate)."""
 
     SECTION: ClassVar[str] = "integrator"
-    kind: Literal["explicit", "implicit"] = _f(
-        "implicit", "explicit (symplectic Euler) or implicit (backward Euler)")
+    kind: Literal["explicit", "implicit", "reduced"] = _f(
+        "implicit", "explicit, implicit (backward Euler) or reduced (subspace)")
     substeps: int = _f(1, "steps per frame (explicit: at least the stable count)",
                        Interval(1, 10**6))
     dtype: Literal["float32", "float64"] = _f("float32", "float precision of the simulation")
@@ -636,13 +637,14 @@ class IntegratorConfig(Section):
     cg_max_steps: int = _f(60, "implicit: CG iterations per Newton step", Interval(1, 10**6))
     hessian: Literal["assembled", "autodiff"] = _f(
         "assembled", "Newton matrix: assembled (block-sparse) or autodiff")
+    reduced_iterations: int = _f(1, "reduced: Newton iterations per step", Interval(1, 1000))
     equilibrium_newton_steps: int = _f(20, "equilibrium: Newton iterations", Interval(1, 1000))
     equilibrium_tol: float = _f(1e-9, "equilibrium: Newton update tolerance, m", POSITIVE)
     equilibrium_cg_rtol: float = _f(1e-5, "equilibrium: relative CG tolerance", FRACTION)
     equilibrium_cg_max_steps: int = _f(500, "equilibrium: CG iterations per Newton step",
                                        Interval(1, 10**6))
 
-    def integrator(self, model, fps: float):
+    def integrator(self, model, fps: float, on_progress=None):
         """``(integrator, substeps)`` for frames at ``fps`` of ``model``
         (:func:`facejax.simulation.make_integrator`)."""
         from facejax.simulation import make_integrator
@@ -650,7 +652,9 @@ class IntegratorConfig(Section):
         return make_integrator(model, self.kind, fps, self.substeps,
                                newton_steps=self.newton_steps, tol=self.tol,
                                cg_rtol=self.cg_rtol, cg_max_steps=self.cg_max_steps,
-                               hessian=self.hessian)
+                               hessian=self.hessian,
+                               reduced_iterations=self.reduced_iterations,
+                               on_progress=on_progress)
 
     def equilibrium_solver(self):
         """The :class:`~facejax.integrate.EquilibriumSolver` of this section."""

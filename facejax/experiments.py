@@ -434,11 +434,21 @@ def _rollout(b, tl, cfg: Config, progress, kind: str):
 
     fps, duration = cfg.video.fps, cfg.video.duration
     nframe = int(round(duration * fps))
+    build = None
+    if cfg.integrator.kind == "reduced":
+        from facejax.simulation import reduced_build_steps
+
+        build = progress.add_task(f"{kind}: reduced basis and stiffness (cached after the "
+                                  "first run)", total=reduced_build_steps(b.model))
+    integrator = cfg.integrator.integrator(
+        b.model, fps, on_progress=None if build is None else lambda: progress.advance(build))
+    if build is not None:
+        progress.update(build, completed=reduced_build_steps(b.model))
     task = progress.add_task(f"{kind}: rollout ({cfg.integrator.kind}), {nframe} frames",
                              total=nframe)
     try:
         start = neutral_state(b.model, cfg.integrator.equilibrium_solver())
-        return rollout_timeline(b.model, tl, fps, duration, cfg.integrator.integrator(b.model, fps),
+        return rollout_timeline(b.model, tl, fps, duration, integrator,
                                 start=start, on_chunk=lambda n: progress.advance(task, n))
     except (RuntimeError, ValueError) as err:
         from facejax.commands.common import diverged

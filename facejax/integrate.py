@@ -24,6 +24,7 @@ solvers of the inverse problem, as ARCHITECTURE.md plans.
 from __future__ import annotations
 
 from functools import partial
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -48,7 +49,27 @@ from facejax.tissue import forces as tf
 from facejax.tissue.sparse import block_matvec
 
 
-class ExplicitEuler(eqx.Module):
+class Integrator(eqx.Module):
+    """A time stepper: ``step(model, carry, controls) -> carry`` on a carry that holds the
+    :class:`FaceState` (the state itself, unless the integrator carries more, as
+    :class:`facejax.reduced_dynamics.ReducedImplicitEuler` does its reduced coordinates).
+
+    ``min_chunk_frames``: the fewest frames worth one call of :func:`advance` when a rollout
+    is run in chunks for progress (a call has a fixed cost, ~35 ms on level 1, that only
+    matters to a stepper this fast)."""
+
+    min_chunk_frames: ClassVar[int] = 1
+
+    def begin(self, model: FaceModel, state: FaceState):
+        """The carry that starts a rollout at ``state``."""
+        return state
+
+    def state_of(self, carry) -> FaceState:
+        """The :class:`FaceState` in a carry."""
+        return carry
+
+
+class ExplicitEuler(Integrator):
     """Semi-implicit (symplectic) Euler: v ← v + dt F/m; x ← x + dt v (the seed's integrator).
 
     Stable only below the lattice's limit (:func:`stable_time_step`), tens of microseconds for
@@ -65,7 +86,7 @@ class ExplicitEuler(eqx.Module):
         return enforce_skull(model, state.replace(x=x, v=v, t=state.t + self.dt), controls)
 
 
-class ImplicitEuler(eqx.Module):
+class ImplicitEuler(Integrator):
     """Backward Euler, stable at frame-rate steps.
 
     ``x₊`` minimises the incremental potential
@@ -104,12 +125,22 @@ class ImplicitEuler(eqx.Module):
 
 
 def _incremental_potential(x, args, dt):
-    """½ ‖x − x̂‖²_M / dt² + Π(x) + D(x): the function backward Euler's step minimises, J.
-
-    D is the Rayleigh damping's dissipation potential over the step, with spring directions and
-    prisms' stretched frames frozen at the start of the step so that it is quadratic.
-    """
+    """½ ‖x − x̂‖²_M / dt² + Π(x) + D(x): the function backward Euler's step minimises, J."""
     model, state, controls = args
+    m = model.node_mass[:, None]
+    inertia = 0.5 * jnp.sum(m * (x - state.x - dt * state.v) ** 2) / dt**2
+    return (inertia + potential_energy(model, x, controls)
+            + step_dissipation(model, state, controls, x - state.x) / dt)
+
+
+def step_dissipation(model: FaceModel, state: FaceState, controls: Controls,
+                     dx: jax.Array) -> jax.Array:
+    """dt·D, J·s: the Rayleigh damping's dissipation potential for a displacement ``dx``
+    (nfree, 3) m of the free nodes over a step from ``state``, quadratic in ``dx``.
+
+    Spring directions and the prisms' stretched frames are frozen at ``state`` so that it is
+    quadratic; its gradient divided by dt is the damping force ``C dx / dt``.
+    """
     bone, _ = bone_pose(model, controls)
     xa = jnp.concatenate([state.x, bone])
     i, j = model.spring_ij[:, 0], model.spring_ij[:, 1]
@@ -117,22 +148,21 @@ def _incremental_potential(x, args, dt):
     u = d / jnp.maximum(tf.safe_norm(d), 1e-12)[:, None]
     gamma = model.damping_time * model.spring_k()
     m = model.node_mass[:, None]
-    dx = jnp.concatenate([x - state.x, jnp.zeros_like(bone)])
-    de = jnp.sum((dx[j] - dx[i]) * u, axis=1)
+    dxa = jnp.concatenate([dx, jnp.zeros_like(bone)])
+    de = jnp.sum((dxa[j] - dxa[i]) * u, axis=1)
     # The prisms' transverse shear increment, their stretched frames frozen like the springs.
     w = model.prism_shear_weights
     dg = tf.transverse_shear_increment(
         tf.stretched_frame(tf.prism_corners(xa, model.prism_nodes), w),
-        tf.stretched_frame(tf.prism_corners(dx, model.prism_nodes), w))
+        tf.stretched_frame(tf.prism_corners(dxa, model.prism_nodes), w))
     shear = jnp.sum(model.prism_rest_volume * tf.shear_quadratic(dg, model.shear_stiffness()))
-    inertia = 0.5 * jnp.sum(m * (x - state.x - dt * state.v) ** 2) / dt**2
-    dissipation = 0.5 * (
-        jnp.sum(gamma * de**2) + model.damping_time * shear
-        + model.mass_damping * jnp.sum(m * dx[: model.nfree] ** 2)) / dt
-    return inertia + potential_energy(model, x, controls) + dissipation
+    return 0.5 * (jnp.sum(gamma * de**2) + model.damping_time * shear
+                  + model.mass_damping * jnp.sum(m * dx**2))
 
 
-INTEGRATORS = {"explicit": ExplicitEuler, "implicit": ImplicitEuler}
+# The names configs choose from (facejax.simulation.make_integrator builds each; "reduced" is
+# facejax.reduced_dynamics.ReducedImplicitEuler).
+INTEGRATORS = ("explicit", "implicit", "reduced")
 
 
 def _minimise(energy, x0, mass_weight, stiffness_weight, args, opts, coarse=None,
@@ -366,29 +396,42 @@ def simulate(
     Args:
       controls: a :class:`Controls` whose leaves carry a leading frame axis (nframe, ...),
         held constant over each frame's substeps.
-      integrator: an :class:`ExplicitEuler` or :class:`ImplicitEuler` (its ``dt`` is the
-        substep; the frame interval is ``substeps * dt``).
+      integrator: an :class:`Integrator` (:class:`ExplicitEuler`, :class:`ImplicitEuler` or
+        :class:`facejax.reduced_dynamics.ReducedImplicitEuler`); its ``dt`` is the substep,
+        the frame interval ``substeps * dt``.
       checkpoint: rematerialise each frame's substeps in the backward pass, so a gradient's
         memory grows with frames, not steps.
     Returns:
       the final state and the trajectory sampled once per frame.
     """
 
-    def frame(state, frame_controls):
-        def sub(s, _):
-            return integrator.step(model, s, frame_controls), None
+    carry, traj = advance(model, integrator.begin(model, state0), controls, integrator,
+                          substeps, checkpoint)
+    return integrator.state_of(carry), traj
 
-        state, _ = jax.lax.scan(sub, state, None, length=substeps)
-        return state, None
+
+@eqx.filter_jit
+def advance(model: FaceModel, carry, controls: Controls, integrator, substeps: int = 1,
+            checkpoint: bool = False):
+    """:func:`simulate` from an integrator's carry (``integrator.begin(model, state)``), for
+    rollouts in chunks that keep the integrator's solver memory between them. Returns the final
+    carry and the trajectory."""
+
+    def frame(carry, frame_controls):
+        def sub(c, _):
+            return integrator.step(model, c, frame_controls), None
+
+        carry, _ = jax.lax.scan(sub, carry, None, length=substeps)
+        return carry, None
 
     frame_fn = jax.checkpoint(frame) if checkpoint else frame
 
-    def body(state, frame_controls):
-        state, _ = frame_fn(state, frame_controls)
-        state = _check_finite(state)
-        return state, (state.x, state.t, state.a)
+    def body(carry, frame_controls):
+        carry, _ = frame_fn(carry, frame_controls)
+        state = _check_finite(integrator.state_of(carry))
+        return carry, (state.x, state.t, state.a)
 
-    final, (xs, ts, acts) = jax.lax.scan(body, state0, controls)
+    final, (xs, ts, acts) = jax.lax.scan(body, carry, controls)
     return final, Trajectory(x=xs, t=ts, a=acts)
 
 

@@ -28,8 +28,8 @@ from facejax.integrate import (
     EquilibriumSolver,
     ExplicitEuler,
     ImplicitEuler,
+    advance,
     equilibrium,
-    simulate,
     stable_time_step,
 )
 
@@ -55,11 +55,24 @@ def neutral_state(model: FaceModel, solver: EquilibriumSolver | None = None) -> 
 
 def make_integrator(model: FaceModel, name: str, fps: float, substeps: int = 1,
                     newton_steps: int = 3, tol: float = 1e-8, cg_rtol: float = 1e-2,
-                    cg_max_steps: int = 60, hessian: str = "assembled"):
+                    cg_max_steps: int = 60, hessian: str = "assembled",
+                    reduced_iterations: int = 1, on_progress=None):
     """(integrator, substeps) for frame rate ``fps``: implicit Euler at the frame step split
-    into ``substeps``, or explicit Euler at the largest stable step that divides the frame
-    evenly (at least ``substeps`` of them). The Newton/CG options are the implicit one's."""
+    into ``substeps``; ``reduced``, the same in the face's reduced subspace
+    (:mod:`facejax.reduced_dynamics`; its basis and control stiffness are built on first use
+    and cached, ``on_progress()`` ticking :func:`reduced_build_steps` times); or explicit Euler
+    at the largest stable step that divides the frame evenly (at least ``substeps`` of them).
+    The Newton/CG options are the implicit one's, ``reduced_iterations`` the reduced one's
+    Newton iterations per step."""
     frame_dt = 1.0 / fps
+    if name == "reduced":
+        from facejax.reduced import load_or_build_basis
+        from facejax.reduced_dynamics import load_or_build_control_stiffness, reduced_integrator
+
+        rb = load_or_build_basis(model, on_snapshot=on_progress)
+        stiffness = load_or_build_control_stiffness(model, rb, on_control=on_progress)
+        return reduced_integrator(model, rb, frame_dt / substeps, stiffness,
+                                  iterations=reduced_iterations, tol=tol), substeps
     if name == "implicit":
         # Inexact Newton: a 1e-2 CG tolerance and three Newton steps move the skin within 2 µm
         # of a tight solve (measured on a smile at 30 fps) in half the time of the defaults.
@@ -69,13 +82,26 @@ def make_integrator(model: FaceModel, name: str, fps: float, substeps: int = 1,
     if name == "explicit":
         sub = max(substeps, math.ceil(frame_dt / stable_time_step(model)))
         return ExplicitEuler(frame_dt / sub), sub
-    raise FacejaxError(f"integrator: expected 'implicit' or 'explicit', got {name!r}")
+    raise FacejaxError(
+        f"integrator: expected 'implicit', 'reduced' or 'explicit', got {name!r}")
 
 
-def chunk_length(nframe: int, chunks: int = 15) -> int:
-    """The largest divisor of ``nframe`` at most ``nframe / chunks``: equal chunks, one compile."""
-    target = max(1, nframe // chunks)
-    return max(d for d in range(1, target + 1) if nframe % d == 0)
+def reduced_build_steps(model: FaceModel) -> int:
+    """How many times building the ``reduced`` integrator ticks ``on_progress`` (when nothing
+    is cached)."""
+    from facejax.reduced import snapshot_count
+
+    return snapshot_count(model) + model.muscles.nmuscle + 3
+
+
+def chunk_length(nframe: int, chunks: int = 15, minimum: int = 1) -> int:
+    """Frames per chunk: the largest divisor of ``nframe`` at most ``nframe / chunks``
+    (equal chunks, one compile). With a ``minimum`` above 1, at least ``minimum`` frames (or
+    all): that bound's largest divisor, or the bound itself when every divisor is below half
+    of it (a shorter last chunk, one more compile)."""
+    target = max(1, nframe // chunks, min(minimum, nframe))
+    best = max(d for d in range(1, target + 1) if nframe % d == 0)
+    return target if minimum > 1 and 2 * best < target else best
 
 
 def rollout_timeline(model: FaceModel, timeline: Timeline, fps: float,
@@ -100,19 +126,20 @@ def rollout_timeline(model: FaceModel, timeline: Timeline, fps: float,
     dtype = model.rest.dtype
     skin = [np.asarray(skin_positions(model, state.x), np.float64)]
     acts = [np.asarray(state.a, np.float64)]
-    chunk = chunk_length(nframe)
+    chunk = chunk_length(nframe, minimum=integ.min_chunk_frames)
+    carry = integ.begin(model, state)
     for k0 in range(1, nframe + 1, chunk):
         ctrl = face_controls_sequence(model, jax.numpy.asarray(values[k0:k0 + chunk], dtype))
-        state, traj = simulate(model, state, ctrl, integ, substeps)
+        carry, traj = advance(model, carry, ctrl, integ, substeps)
         x = np.asarray(traj.x)
         skin.extend(np.asarray(x[:, : model.nvert], np.float64))
         acts.extend(np.asarray(traj.a, np.float64))
         if on_chunk is not None:
-            on_chunk(chunk)
+            on_chunk(len(x))
     skin = np.stack(skin)
     if not np.all(np.isfinite(skin)):
         raise FacejaxError("simulation diverged (non-finite positions); try a higher --fps")
-    return Clip(times, values, np.stack(acts), skin, state)
+    return Clip(times, values, np.stack(acts), skin, integ.state_of(carry))
 
 
 def static_pose(model: FaceModel, controls: np.ndarray, x0=None,

@@ -138,7 +138,7 @@ def test_no_jax_import():
     ({"integrator": {"cg_rtol": 1.0}}, "cfg.toml:integrator.cg_rtol: expected a number in "
                                        "(0, 1), got 1.0"),
     ({"integrator": {"kind": "rk4"}}, "cfg.toml:integrator.kind: expected one of explicit, "
-                                      "implicit, got 'rk4'"),
+                                      "implicit, reduced, got 'rk4'"),
     ({"neck": {"dt": 0.1}}, "cfg.toml:neck.dt: expected a number in (0, 0.01], got 0.1"),
     ({"neck": {"target": [1, 2]}}, "cfg.toml:neck.target: expected a list of 3 numbers, got "
                                    "[1, 2]"),

@@ -5,6 +5,12 @@
 - ``realtime_factor``: simulated seconds per wall second for ``--seconds`` (1 s) of a smile
   (neutral → happiness over 0.4 s, held) at 30 fps with implicit Euler at the frame step, on the
   generic face at ``--level`` (default level), after compilation.
+- ``realtime_factor_reduced`` (``_reduced2``): the same smile with the reduced-subspace
+  implicit Euler (``integrator = "reduced"``, 1 and 2 Newton iterations per step), every frame
+  of a second run timed, its basis and control stiffness loaded from the cache (built first
+  when missing, not timed), and
+  ``reduced_skin_error_max_mm`` / ``_mean_mm``: its skin's distance from the full implicit
+  rollout over every frame, against the smile's ``smile_skin_disp_max_mm``.
 - ``realtime_factor_explicit``: the same smile with explicit Euler at the stable step, over
   ``--explicit-frames`` frames (after the first, which compiles; the rate extrapolates).
 - ``render_fps``: textured face with eyes and mouth at 512×512 (``FaceRenderer``, one sample per
@@ -22,6 +28,8 @@ from facejax.xla_flags import set_xla_cpu_flags
 
 set_xla_cpu_flags()
 
+import numpy as np  # noqa: E402
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -36,7 +44,7 @@ def main(argv=None) -> int:
     from facejax.face import build_face_model
     from facejax.mesh.generic import DEFAULT_LEVEL, generic_face
     from facejax.scene import FaceRenderer
-    from facejax.simulation import neutral_state, rollout_timeline
+    from facejax.simulation import make_integrator, neutral_state, rollout_timeline
 
     level = DEFAULT_LEVEL if args.level is None else args.level
     face = generic_face(level)
@@ -58,6 +66,22 @@ def main(argv=None) -> int:
         1e3 * (clip.skin[-1, face.landmarks["cheilion_l"], 1]
                - clip.skin[0, face.landmarks["cheilion_l"], 1]))
 
+    disp = np.linalg.norm(clip.skin - clip.skin[0], axis=-1).max()
+    res["smile_skin_disp_max_mm"] = float(1e3 * disp)
+    t = time.perf_counter()
+    make_integrator(model, "reduced", fps)  # basis and stiffness: cached after the first run
+    res["reduced_setup_s"] = time.perf_counter() - t
+    for iters, suffix in ((1, ""), (2, "2")):
+        integ = make_integrator(model, "reduced", fps, reduced_iterations=iters)
+        rollout_timeline(model, tl, fps, args.seconds, integ, start=neutral)  # compiles
+        # Every frame timed (the onset costs more Newton work than the hold), chunks included.
+        t = time.perf_counter()
+        red = rollout_timeline(model, tl, fps, args.seconds, integ, start=neutral)
+        res[f"realtime_factor_reduced{suffix}"] = args.seconds / (time.perf_counter() - t)
+        err = np.linalg.norm(red.skin - clip.skin, axis=-1)
+        res[f"reduced{suffix}_skin_error_max_mm"] = float(1e3 * err.max())
+        res[f"reduced{suffix}_skin_error_mean_mm"] = float(1e3 * err.mean())
+
     exp_s = args.explicit_frames / fps
     stamps = []
     rollout_timeline(model, tl, fps, exp_s, "explicit", start=neutral,
@@ -73,7 +97,8 @@ def main(argv=None) -> int:
         for k in range(n):
             r.render(clip.skin[k % len(clip.skin)])
         res[key] = n / (time.perf_counter() - t)
-    res["targets"] = {"realtime_factor": 1.0, "render_fps": 30.0}
+    res["targets"] = {"realtime_factor": 1.0, "realtime_factor_reduced": 1.0,
+                      "render_fps": 30.0}
     res["render_ratio_vs_supersampled"] = res["render_fps"] / res["render_fps_supersampled"]
 
     width = max(len(k) for k in res)

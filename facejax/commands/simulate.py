@@ -50,9 +50,12 @@ def register(subparsers) -> None:
                    help="frame rate of the rollout and video (default: the timeline's, else 30)")
     p.add_argument("--duration", type=positive_number("--duration"), default=None, metavar="S",
                    help="seconds to simulate (default: the timeline's; 1.0 for --expression)")
-    p.add_argument("--integrator", choices=("implicit", "explicit"), default="implicit",
-                   help="implicit Euler at the frame step (default) or explicit Euler at the "
-                        "stable step")
+    p.add_argument("--integrator", choices=("implicit", "reduced", "explicit"),
+                   default="implicit",
+                   help="implicit Euler at the frame step (default); reduced: the same in the "
+                        "face's reduced subspace, real time on level 1 (its basis is built "
+                        "and cached on first use, minutes); or explicit Euler at the stable "
+                        "step")
     p.add_argument("--size", type=int, default=512, metavar="PX",
                    help="video width and height, pixels (default 512)")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
@@ -139,10 +142,19 @@ def cmd_simulate(args) -> int:
         b = build(spec)
         timings["build_s"] = sum(b.times.values())
         prog.update(task, total=1, completed=1)
+        integrator = args.integrator
+        if integrator == "reduced":
+            from facejax.simulation import make_integrator, reduced_build_steps
+
+            task = prog.add_task("reduced basis and stiffness (cached after the first run)",
+                                 total=reduced_build_steps(b.model))
+            integrator = make_integrator(b.model, "reduced", fps,
+                                         on_progress=lambda: prog.advance(task))
+            prog.update(task, completed=reduced_build_steps(b.model))
         task = prog.add_task(f"rollout ({args.integrator}), {nframe} frames", total=nframe)
         t = time.perf_counter()
         try:
-            clip = rollout_timeline(b.model, tl, fps, duration, args.integrator,
+            clip = rollout_timeline(b.model, tl, fps, duration, integrator,
                                     on_chunk=lambda n: prog.advance(task, n))
         except (RuntimeError, ValueError) as err:
             from facejax.commands.common import diverged

@@ -1,0 +1,328 @@
+"""Backward Euler in the face's reduced subspace: frame-rate dynamics in real time.
+
+The full implicit step (:class:`facejax.integrate.ImplicitEuler`) solves for every lattice
+coordinate (40k on level 1) and costs ~0.3 s per 1/30 s step on two cores. Real-time
+deformable simulation restricts the dynamics to a low-dimensional subspace instead
+(Barbič & James 2005, "Real-time subspace integration for St. Venant–Kirchhoff deformable
+models"): here the subspace of :mod:`facejax.reduced`, the static responses of every control,
+
+    x(q, c) = carry(origin + Φ q, pose(c)),
+
+so the same basis that fits video runs the face forward. Each step minimises backward Euler's
+incremental potential restricted to it,
+
+    E(q) = ½ ‖x(q) − x̂‖²_M / dt² + ½ (q − qₙ)ᵀ C_r (q − qₙ) / dt + Π(x(q); c),
+    x̂ = xₙ + dt vₙ,
+
+exactly for the inertia (``Mr = ΦᵀMΦ``, since the carry is rigid per bone) and the full
+nonlinear potential Π (tissue, biphasic springs, volume, contact, muscles, gravity), with the
+Rayleigh damping restricted once at the neutral face (``C_r = ΦᵀCΦ``, the reduced damping of
+Barbič & James; the full step freezes C at the start of each step instead). The r ≈ 60–100
+unknowns are solved by BFGS from an inverse Hessian that the rollout carries from step to step,
+so a step costs a few full-lattice energy gradients (~8 ms each on level 1) and no sparse
+solve. A step's solution is differentiated by the implicit function theorem (one small CG solve,
+preconditioned by the carried inverse Hessian, per tangent).
+
+What the subspace cannot do: deformations outside the span of the snapshots (an arbitrary
+external push) are projected away; :func:`facejax.reduced.subspace_error` measures the span.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from facejax.face import (
+    Controls,
+    FaceModel,
+    FaceState,
+    advance_activation,
+    kinematic_pose,
+    potential_energy,
+)
+from facejax.integrate import _MAX_HALVINGS, Integrator, step_dissipation
+from facejax.reduced import (
+    ReducedBasis,
+    positions,
+    subspace_jacobian,
+    uncarry,
+)
+
+
+class ReducedCarry(eqx.Module):
+    """A reduced rollout's carry: the full ``state`` and ``q`` (r,) m, its reduced
+    coordinates."""
+
+    state: FaceState
+    q: jax.Array
+
+
+class ReducedImplicitEuler(Integrator):
+    """Backward Euler restricted to the subspace of ``rb`` (see the module docstring).
+
+    Build it with :func:`reduced_integrator`. ``mass`` (r, r) kg and ``damping`` (r, r) N·s/m
+    are the reduced mass and Rayleigh damping matrices; ``step_hessian`` (r, r) N/m the step's
+    Hessian at the neutral face, and ``stiffness_slopes`` (2 nk, r²) N/m how the reduced
+    stiffness changes with each bone-or-muscle control over the first and the second half of
+    its range (from :func:`control_stiffness`, the Hessians at its equilibria alone at half
+    and full range). Interpolated piecewise linearly in the step's controls, they give each
+    step's first Newton matrix (an expression stiffens the biphasic tissue up
+    to ~10x along some modes, so the neutral matrix alone overshoots). Each step runs at most
+    ``iterations`` BFGS updates from it (each back-tracked on E), from ``qₙ``, stopping when an
+    update is below ``tol`` m; tangents solve to relative ``cg_rtol`` in at most ``cg_steps``
+    CG iterations.
+    """
+
+    min_chunk_frames: ClassVar[int] = 15
+
+    rb: ReducedBasis
+    mass: jax.Array
+    damping: jax.Array
+    step_hessian: jax.Array
+    neutral_inverse: jax.Array
+    stiffness_slopes: jax.Array
+    dt: float
+    iterations: int = 1
+    tol: float = 1e-8
+    cg_steps: int = 30
+    cg_rtol: float = 1e-5
+
+    def begin(self, model: FaceModel, state: FaceState) -> ReducedCarry:
+        """The carry at ``state``: its positions projected onto the subspace (exact when they
+        lie in it, as the neutral state and every state of a reduced rollout do)."""
+        y = uncarry(model, state.x, state.pose) - self.rb.origin
+        q = y.reshape(-1) @ self.rb.basis.reshape(-1, self.rb.rank)
+        return ReducedCarry(state, q)
+
+    def state_of(self, carry: ReducedCarry) -> FaceState:
+        return carry.state
+
+    def step(self, model: FaceModel, carry: ReducedCarry, controls: Controls) -> ReducedCarry:
+        dt = self.dt
+        state, controls = advance_activation(model, carry.state, controls, dt)
+        rb = self.rb
+        # x(q) = x0 + Φc q for this step's pose: carrying the modes once per step keeps the
+        # rotation out of the energy evaluations (~5 ms of each on level 1).
+        # Φc as a (3 nfree, r) matrix: XLA:CPU's products with the (nfree, 3, r) array are 5x
+        # slower. The barrier materialises x0 and Φc once: fused into the energy's gathers,
+        # their rotations would be recomputed in each (measured 50 against 23 ms a step).
+        x0, phi = jax.lax.optimization_barrier((
+            positions(model, rb, controls, jnp.zeros(rb.rank, rb.origin.dtype)),
+            subspace_jacobian(model, rb, controls).reshape(-1, rb.rank)))
+        xhat = state.x + dt * state.v
+        b = (model.node_mass[:, None] * (xhat - x0)).reshape(-1) @ phi
+        args = (model, controls, x0, phi, b, carry.q, self.mass, self.damping)
+        opts = (dt, self.iterations, self.tol, self.cg_steps, self.cg_rtol)
+        # (Starting from qₙ, not an extrapolation: an inexact solve from a guess with more
+        # momentum than qₙ let a smile run away on level 1.)
+        matrices = jax.lax.stop_gradient((self.newton_matrix(controls), self.neutral_inverse))
+        q = _solve_step(args, jax.lax.stop_gradient(carry.q), matrices, opts)
+        x = x0 + (phi @ q).reshape(x0.shape)
+        state = state.replace(x=x, v=(x - state.x) / dt, t=state.t + dt,
+                              pose=kinematic_pose(controls))
+        return ReducedCarry(state, q)
+
+    def newton_matrix(self, controls: Controls) -> jax.Array:
+        """(r, r) N/m: the step Hessian estimated for ``controls``."""
+        u = jnp.clip(jnp.concatenate([controls.activation, kinematic_pose(controls)])
+                     / _control_range(controls.activation.shape[0]), 0.0, 1.0)
+        weights = jnp.concatenate([jnp.minimum(u, 0.5), jnp.maximum(u - 0.5, 0.0)]) * 2.0
+        return self.step_hessian + (weights @ self.stiffness_slopes).reshape(
+            self.step_hessian.shape)
+
+
+def step_energy(q: jax.Array, args, dt: float) -> jax.Array:
+    """E(q), J: backward Euler's incremental potential in the subspace, up to a constant.
+
+    ``args = (model, controls, x0, phi, b, q_prev, mass, damping)``: the lattice is
+    ``x0 + phi @ q`` (the subspace carried to the step's pose: (nfree, 3) m and (3 nfree, r)),
+    ``b = phiᵀ M (x̂ − x0)`` the inertial prediction pulled back to it.
+    """
+    model, controls, x0, phi, b, q_prev, mass, damping = args
+    dq = q - q_prev
+    inertia = (0.5 * q @ (mass @ q) - q @ b) / dt**2
+    return (inertia + 0.5 * dq @ (damping @ dq) / dt
+            + potential_energy(model, x0 + (phi @ q).reshape(x0.shape), controls))
+
+
+def _dense_solve(matrix, precond, b):
+    """``matrix⁻¹ b`` for a small SPD ``matrix`` by CG preconditioned with ``precond`` ≈ its
+    inverse. (Not LAPACK: a factorisation inside the rollout's loop cost ~7 ms a step on
+    level 1, against ~0.5 ms for these few dozen small products.)"""
+    return jax.scipy.sparse.linalg.cg(lambda v: matrix @ v, b, tol=_DENSE_RTOL, atol=0.0,
+                                      maxiter=_DENSE_STEPS, M=lambda r: precond @ r)[0]
+
+
+_DENSE_RTOL = 1e-4
+_DENSE_STEPS = 40
+
+
+def _newton_minimise(args, q0, matrices, opts):
+    """q: Newton iterations with a fixed matrix (``matrices = (newton, its preconditioner)``)
+    on :func:`step_energy` from ``q0``, each update halved until E does not rise (one
+    value-and-gradient per trial point)."""
+    dt, iterations, tol = opts[:3]
+    newton, precond = matrices
+    vg = jax.value_and_grad(step_energy)
+    floor = 16 * jnp.finfo(q0.dtype).eps * jnp.max(jnp.abs(args[2]))
+    tol = jnp.maximum(tol, floor)
+
+    def cond(c):
+        return (c[3] < iterations) & (c[4] > tol)
+
+    def body(c):
+        q, e, g, k, _ = c
+        slack = 64 * jnp.finfo(q.dtype).eps * jnp.abs(e)
+
+        def rises(t):
+            return (t[3] < _MAX_HALVINGS) & ~(t[1] <= e + slack)
+
+        def halve(t):
+            d = 0.5 * t[0]
+            return (d, *vg(q - d, args, dt), t[3] + 1)
+
+        d = _dense_solve(newton, precond, g)
+        # Where the interpolated matrix is not positive definite along g, the neutral inverse
+        # still gives a descent direction.
+        d = jnp.where(d @ g > 0, d, precond @ g)
+        d, en, gn, _ = jax.lax.while_loop(rises, halve, (d, *vg(q - d, args, dt), 0))
+        # No halving lowered E (or it is not finite there): keep q, and stop.
+        ok = en <= e + slack
+        d = jnp.where(ok, d, 0.0)
+        return q - d, jnp.where(ok, en, e), jnp.where(ok, gn, g), k + 1, jnp.max(jnp.abs(d))
+
+    e0, g0 = vg(q0, args, dt)
+    init = (q0, e0, g0, jnp.zeros((), jnp.int32), jnp.full((), jnp.inf, q0.dtype))
+    return jax.lax.while_loop(cond, body, init)[0]
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _solve_step(args, q0, matrices, opts):
+    return _newton_minimise(args, q0, matrices, opts)
+
+
+@_solve_step.defjvp
+def _solve_step_jvp(opts, primals, tangents):
+    args, q0, matrices = primals
+    q = _solve_step(args, q0, matrices, opts)
+    dt, _, _, cg_steps, cg_rtol = opts
+    grad = jax.grad(step_energy)
+    _, rhs = jax.jvp(lambda a: grad(q, a, dt), (args,), (tangents[0],))
+
+    def hvp(t):
+        return jax.jvp(lambda z: grad(z, args, dt), (q,), (t,))[1]
+
+    def solve(mv, b):
+        return jax.scipy.sparse.linalg.cg(mv, b, tol=cg_rtol, atol=0.0, maxiter=cg_steps,
+                                          M=lambda r: _dense_solve(*matrices, r))[0]
+
+    return q, jax.lax.custom_linear_solve(hvp, -rhs, solve, symmetric=True)
+
+
+def _control_range(nmuscle: int) -> np.ndarray:
+    """(nmuscle + 3,) the full range of each control of :func:`control_stiffness`."""
+    from facejax.controls import JAW_OPEN_MAX
+
+    return np.concatenate([np.ones(nmuscle), [JAW_OPEN_MAX, 1.0, 1.0]])
+
+
+def control_stiffness(model: FaceModel, rb: ReducedBasis, on_control=None) -> np.ndarray:
+    """(nmuscle + 3, 2, r, r) N/m: the reduced Hessian of Π at the equilibrium of each control
+    alone (the muscles, ``jaw_open``, ``eyelid_close_l``/``_r``) at half and full range, less
+    the neutral one (host side; two reduced solves and Hessians per control, ~1 s each on
+    level 1). ``on_control()`` ticks progress once per control."""
+    from facejax.reduced import ReducedSolver, reduced_hessian, solve_reduced
+
+    dtype = rb.origin.dtype
+    hess = eqx.filter_jit(reduced_hessian)
+    solve = eqx.filter_jit(solve_reduced)
+    k0 = hess(model, rb, Controls.zeros(model), jnp.zeros(rb.rank, dtype))
+    span = _control_range(model.muscles.nmuscle)
+    out = np.zeros((len(span), 2, rb.rank, rb.rank), np.float32)
+    for k, top in enumerate(span):
+        q = jnp.zeros(rb.rank, dtype)
+        for j, level in enumerate((0.5, 1.0)):
+            u = np.zeros(len(span))
+            u[k] = level * top
+            c = _controls_of(model, jnp.asarray(u, dtype))
+            q = solve(model, rb, c, q, ReducedSolver())
+            out[k, j] = np.asarray(hess(model, rb, c, q) - k0)
+        if on_control is not None:
+            on_control()
+    return 0.5 * (out + np.swapaxes(out, -1, -2))
+
+
+def _controls_of(model: FaceModel, u: jax.Array) -> Controls:
+    """The :class:`Controls` of (activations..., jaw, eyelid l, eyelid r)."""
+    n = model.muscles.nmuscle
+    return Controls.zeros(model).replace(activation=u[:n], jaw=u[n], eyelid=u[n + 1:])
+
+
+def reduced_integrator(model: FaceModel, rb: ReducedBasis, dt: float,
+                       stiffness: np.ndarray | None = None,
+                       **options) -> ReducedImplicitEuler:
+    """The :class:`ReducedImplicitEuler` of ``rb`` at step ``dt`` s (host side, once per face
+    and step). ``stiffness``: :func:`control_stiffness` (computed when not given; cache it
+    with :func:`load_or_build_control_stiffness`). ``options``: the integrator's
+    ``iterations``, ``tol``, ``cg_steps``, ``cg_rtol``."""
+    dtype = rb.origin.dtype
+    m = np.asarray(model.node_mass, np.float64)
+    phi = np.asarray(rb.basis, np.float64)
+    mass = np.einsum("nkr,n,nks->rs", phi, m, phi)
+    neutral = FaceState(x=rb.origin, v=jnp.zeros_like(rb.origin), t=jnp.zeros((), dtype),
+                        a=jnp.zeros((model.muscles.nmuscle,), dtype), pose=jnp.zeros(3, dtype))
+    zeros = Controls.zeros(model)
+
+    def dissipation(dq):
+        return step_dissipation(model, neutral, zeros, rb.basis @ dq)
+
+    damping = np.asarray(jax.jit(jax.hessian(dissipation))(jnp.zeros(rb.rank, dtype)),
+                         np.float64)
+    damping = 0.5 * (damping + damping.T)
+    k0 = np.linalg.inv(np.asarray(rb.stiffness_inv, np.float64))
+    step_hessian = mass / dt**2 + damping / dt + 0.5 * (k0 + k0.T)
+    if stiffness is None:
+        stiffness = control_stiffness(model, rb)
+    half, full = stiffness[:, 0], stiffness[:, 1]
+    # (A flat (2 nk, r²) matrix: one matrix-vector product per step. Sliced and contracted as
+    # (nk, 2, r, r) inside the rollout's loop it cost ~8 ms a step on level 1.)
+    slopes = np.concatenate([half, full - half]).reshape(2 * len(half), -1)
+    inverse = np.linalg.inv(step_hessian)
+    return ReducedImplicitEuler(
+        rb, jnp.asarray(mass, dtype), jnp.asarray(damping, dtype),
+        jnp.asarray(step_hessian, dtype), jnp.asarray(0.5 * (inverse + inverse.T), dtype),
+        jnp.asarray(slopes, dtype), dt, **options)
+
+
+STIFFNESS_VERSION = 1
+
+
+def load_or_build_control_stiffness(model: FaceModel, rb: ReducedBasis, on_control=None,
+                                    cache: bool = True) -> np.ndarray:
+    """:func:`control_stiffness`, cached on disk beside the basis (by the model's key, the
+    basis and :data:`STIFFNESS_VERSION`; written atomically)."""
+    import hashlib
+
+    from facejax.atomic import atomic_path
+    from facejax.reduced import cache_dir, model_key
+
+    h = hashlib.sha256(f"control-stiffness-v{STIFFNESS_VERSION}".encode())
+    h.update(np.ascontiguousarray(np.asarray(rb.basis)).tobytes())
+    path = cache_dir() / "reduced" / f"{model_key(model)}-stiffness-{h.hexdigest()[:12]}.npy"
+    if cache and path.exists():
+        try:
+            return np.load(path)
+        except (OSError, ValueError):
+            pass  # a damaged cache file is rebuilt
+    out = control_stiffness(model, rb, on_control)
+    if cache:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.save(fh, out)
+    return out

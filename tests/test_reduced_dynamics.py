@@ -1,0 +1,84 @@
+"""Backward Euler in the reduced subspace (facejax.reduced_dynamics) against the full step,
+its rest state and static limit, and its gradients."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+from test_fit import _load, _patch_basis
+
+from facejax import reduced as R
+from facejax.face import Controls, FaceState, build_face_model
+from facejax.integrate import ImplicitEuler, constant_controls, simulate
+from facejax.reduced_dynamics import reduced_integrator
+
+FRAME = 1 / 30
+
+
+@pytest.fixture(scope="module")
+def patch_model():
+    from conftest import _patch_face
+
+    return build_face_model(_patch_face(6), with_muscles=False, dtype=np.float64)
+
+
+def _neutral(model, rb):
+    return FaceState.rest(model).replace(x=rb.origin)
+
+
+def _full_basis(model, origin):
+    """Every coordinate a mode: the subspace is the whole lattice."""
+    eye = jnp.eye(3 * model.nfree, dtype=origin.dtype).reshape(model.nfree, 3, -1)
+    return R.with_stiffness(model, origin, eye, jnp.ones(3 * model.nfree))
+
+
+def test_reduced_step_in_the_whole_space_is_the_full_implicit_step(patch_model):
+    rb, tight = _patch_basis(patch_model)
+    whole = _full_basis(patch_model, rb.origin)
+    # Half the fit tests' push: under the full push this thin patch has several equilibria.
+    c = constant_controls(Controls.zeros(patch_model).replace(external=_load(patch_model, 0.5)),
+                          8)
+    start = _neutral(patch_model, rb)
+    full = simulate(patch_model, start, c, ImplicitEuler(FRAME, newton_steps=30, tol=1e-13,
+                                                           cg_rtol=1e-10, cg_max_steps=2000))[1]
+    red = simulate(patch_model, start, c,
+                   reduced_integrator(patch_model, whole, FRAME, iterations=300, tol=1e-13))[1]
+    moved = float(jnp.max(jnp.abs(full.x[-1] - rb.origin)))
+    err = float(jnp.max(jnp.abs(red.x - full.x)))
+    # They differ only in the damping matrix (restricted at the neutral face here, frozen at
+    # each step's start there) and the full step's skull projection: measured 1e-3 of the push.
+    assert moved > 4e-4
+    assert err < 1e-2 * moved
+
+
+def test_reduced_rollout_rests_at_neutral_and_settles_at_the_reduced_equilibrium(patch_model):
+    rb, _ = _patch_basis(patch_model)
+    integ = reduced_integrator(patch_model, rb, FRAME, iterations=50, tol=1e-13)
+    start = _neutral(patch_model, rb)
+    rest = simulate(patch_model, start, constant_controls(Controls.zeros(patch_model), 5),
+                    integ)[0]
+    assert float(jnp.max(jnp.abs(rest.x - rb.origin))) < 1e-9
+
+    c = Controls.zeros(patch_model).replace(external=_load(patch_model, 2.0))
+    final = simulate(patch_model, start, constant_controls(c, 90), integ)[0]
+    q = R.solve_reduced(patch_model, rb, c, solver=R.ReducedSolver(newton_steps=200, tol=1e-13))
+    static = R.positions(patch_model, rb, c, q)
+    moved = float(jnp.max(jnp.abs(static - rb.origin)))
+    assert moved > 1e-3
+    assert float(jnp.max(jnp.abs(final.x - static))) < 1e-4 * moved
+    assert float(jnp.max(jnp.abs(final.v))) < 1e-6
+
+
+def test_reduced_rollout_gradient_matches_finite_differences(patch_model):
+    rb, _ = _patch_basis(patch_model)
+    integ = reduced_integrator(patch_model, rb, FRAME, iterations=100, tol=1e-14,
+                               cg_steps=100, cg_rtol=1e-13)
+    start = _neutral(patch_model, rb)
+    w = jnp.asarray(np.random.default_rng(3).normal(size=(patch_model.nfree, 3)))
+
+    def objective(s):
+        c = Controls.zeros(patch_model).replace(external=_load(patch_model, s))
+        traj = simulate(patch_model, start, constant_controls(c, 3), integ)[1]
+        return jnp.sum(w * traj.x[-1])
+
+    check_grads(objective, (1.5,), order=1, modes=("fwd", "rev"), eps=1e-4, rtol=1e-4)
