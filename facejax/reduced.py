@@ -218,15 +218,9 @@ def positive_inverse(h: jax.Array, floor: float) -> jax.Array:
 
 
 def subspace_jacobian(model: FaceModel, rb: ReducedBasis, controls: Controls) -> jax.Array:
-    """(nfree, 3, r): ∂x/∂q, the basis carried with the bones (x is affine in q): each mode
-    rotated with the mandible (the lids' shift is a translation, so it leaves the modes)."""
-    _, axis = _hinge(model)
-    angle = controls.jaw * jnp.tile(model.mandible, model.nlayer)
-    c, s = jnp.cos(angle)[:, None, None], jnp.sin(angle)[:, None, None]
-    phi = rb.basis
-    along = jnp.einsum("nkr,k->nr", phi, axis)[:, None, :] * axis[None, :, None]
-    cross = jnp.cross(axis[None, :, None], phi, axisa=1, axisb=1, axisc=1)
-    return phi * c + cross * s + along * (1.0 - c)
+    """(nfree, 3, r): ∂x/∂q, the basis carried with the bones (x is affine in q)."""
+    q = jnp.zeros(rb.rank, rb.origin.dtype)
+    return jax.jacfwd(lambda z: positions(model, rb, controls, z))(q)
 
 
 def reduced_hessian(model: FaceModel, rb: ReducedBasis, controls: Controls,

@@ -18,10 +18,12 @@ exactly for the inertia (``Mr = ΦᵀMΦ``, since the carry is rigid per bone) a
 nonlinear potential Π (tissue, biphasic springs, volume, contact, muscles, gravity), with the
 Rayleigh damping restricted once at the neutral face (``C_r = ΦᵀCΦ``, the reduced damping of
 Barbič & James; the full step freezes C at the start of each step instead). The r ≈ 60–100
-unknowns are solved by BFGS from an inverse Hessian that the rollout carries from step to step,
-so a step costs a few full-lattice energy gradients (~8 ms each on level 1) and no sparse
-solve. A step's solution is differentiated by the implicit function theorem (one small CG solve,
-preconditioned by the carried inverse Hessian, per tangent).
+unknowns are solved by Newton iterations with a matrix interpolated in the controls from
+reduced Hessians precomputed at each control's equilibria (:func:`control_stiffness`), each
+update back-tracked on E, so a step costs two or three full-lattice energy gradients (~10 ms
+each on level 1) and no sparse solve: ~24 ms per 1/30 s step of a smile on level 1 with one
+iteration (measured on this 2-core CPU). A step's solution is differentiated by the implicit
+function theorem (one small CG solve per tangent, preconditioned by the Newton matrix).
 
 What the subspace cannot do: deformations outside the span of the snapshots (an arbitrary
 external push) are projected away; :func:`facejax.reduced.subspace_error` measures the span.
@@ -41,6 +43,7 @@ from facejax.face import (
     Controls,
     FaceModel,
     FaceState,
+    _hinge,
     advance_activation,
     kinematic_pose,
     potential_energy,
@@ -49,7 +52,6 @@ from facejax.integrate import _MAX_HALVINGS, Integrator, step_dissipation
 from facejax.reduced import (
     ReducedBasis,
     positions,
-    subspace_jacobian,
     uncarry,
 )
 
@@ -72,10 +74,11 @@ class ReducedImplicitEuler(Integrator):
     its range (from :func:`control_stiffness`, the Hessians at its equilibria alone at half
     and full range). Interpolated piecewise linearly in the step's controls, they give each
     step's first Newton matrix (an expression stiffens the biphasic tissue up
-    to ~10x along some modes, so the neutral matrix alone overshoots). Each step runs at most
-    ``iterations`` BFGS updates from it (each back-tracked on E), from ``qₙ``, stopping when an
-    update is below ``tol`` m; tangents solve to relative ``cg_rtol`` in at most ``cg_steps``
-    CG iterations.
+    to ~10x along some modes, so the neutral matrix alone overshoots; ``neutral_inverse`` (r, r)
+    m/N, the neutral one's inverse, preconditions its solves). Each step runs at most
+    ``iterations`` Newton updates with it (each back-tracked on E), from ``qₙ``, stopping when
+    an update is below ``tol`` m; tangents solve to relative ``cg_rtol`` in at most
+    ``cg_steps`` CG iterations.
     """
 
     min_chunk_frames: ClassVar[int] = 15
@@ -113,7 +116,7 @@ class ReducedImplicitEuler(Integrator):
         # their rotations would be recomputed in each (measured 50 against 23 ms a step).
         x0, phi = jax.lax.optimization_barrier((
             positions(model, rb, controls, jnp.zeros(rb.rank, rb.origin.dtype)),
-            subspace_jacobian(model, rb, controls).reshape(-1, rb.rank)))
+            carried_basis(model, rb, controls).reshape(-1, rb.rank)))
         xhat = state.x + dt * state.v
         b = (model.node_mass[:, None] * (xhat - x0)).reshape(-1) @ phi
         args = (model, controls, x0, phi, b, carry.q, self.mass, self.damping)
@@ -134,6 +137,19 @@ class ReducedImplicitEuler(Integrator):
         weights = jnp.concatenate([jnp.minimum(u, 0.5), jnp.maximum(u - 0.5, 0.0)]) * 2.0
         return self.step_hessian + (weights @ self.stiffness_slopes).reshape(
             self.step_hessian.shape)
+
+
+def carried_basis(model: FaceModel, rb: ReducedBasis, controls: Controls) -> jax.Array:
+    """(nfree, 3, r): :func:`facejax.reduced.subspace_jacobian` computed directly, each mode
+    rotated with the mandible (the lids' shift is a translation, so it leaves the modes):
+    0.6 against 6.9 ms for its forward-mode Jacobian on level 1, the same values."""
+    _, axis = _hinge(model)
+    angle = controls.jaw * jnp.tile(model.mandible, model.nlayer)
+    c, s = jnp.cos(angle)[:, None, None], jnp.sin(angle)[:, None, None]
+    phi = rb.basis
+    along = jnp.einsum("nkr,k->nr", phi, axis)[:, None, :] * axis[None, :, None]
+    cross = jnp.cross(axis[None, :, None], phi, axisa=1, axisb=1, axisc=1)
+    return phi * c + cross * s + along * (1.0 - c)
 
 
 def step_energy(q: jax.Array, args, dt: float) -> jax.Array:

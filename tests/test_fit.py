@@ -29,13 +29,13 @@ def _load(model, scale):
     return scale * jnp.asarray(f)
 
 
-def _patch_basis(model, extra=6):
-    """A basis spanning the exact equilibria of two loads, plus random directions."""
+def _patch_basis(model, extra=6, loads=(1.0, 2.0)):
+    """A basis spanning the exact equilibria of two ``loads``, plus random directions."""
     # 100 updates: the two-level solve of the large push backtracks through ~60.
     tight = EquilibriumSolver(newton_steps=100, tol=1e-12, cg_rtol=1e-10, cg_max_steps=2000)
     origin = equilibrium(model, Controls.zeros(model), solver=tight).x
     cols = []
-    for s in (1.0, 2.0):
+    for s in loads:
         c = Controls.zeros(model).replace(external=_load(model, s))
         cols.append(np.asarray(equilibrium(model, c, x0=origin, solver=tight).x - origin).ravel())
     rng = np.random.default_rng(0)
@@ -46,17 +46,19 @@ def _patch_basis(model, extra=6):
 
 
 def test_reduced_equilibrium_matches_the_full_solve_in_its_span(patch_model):
-    rb, tight = _patch_basis(patch_model)
-    c = Controls.zeros(patch_model).replace(external=_load(patch_model, 2.0))
+    # Loads of a quarter of the other tests': under the full push this 6 mm patch has several
+    # equilibria 2-3 mm apart (measured), and which one each solve finds depends on rounding.
+    rb, tight = _patch_basis(patch_model, loads=(0.25, 0.5))
+    c = Controls.zeros(patch_model).replace(external=_load(patch_model, 0.5))
     solver = R.ReducedSolver(newton_steps=200, tol=1e-13)
     q = R.solve_reduced(patch_model, rb, c, solver=solver)
     x_red = R.positions(patch_model, rb, c, q)
     x_full = equilibrium(patch_model, c, x0=rb.origin, solver=tight).x
     # The full solve's answer lies in the span; the two differ by the full solve's skull
-    # projection and tolerance (a few µm on this 6 mm thick patch under a ~5 mm push).
+    # projection and tolerance.
     assert float(R.stationarity(patch_model, rb, c, q)) < 1e-6
-    assert float(jnp.max(jnp.abs(x_red - x_full))) < 1e-5
-    assert float(jnp.max(jnp.abs(x_full - rb.origin))) > 1e-3
+    assert float(jnp.max(jnp.abs(x_red - x_full))) < 1e-6
+    assert float(jnp.max(jnp.abs(x_full - rb.origin))) > 4e-4
 
 
 def test_reduced_equilibrium_gradient_matches_finite_differences(patch_model):
