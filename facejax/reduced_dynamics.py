@@ -113,7 +113,8 @@ class ReducedImplicitEuler(Integrator):
         # rotation out of the energy evaluations (~5 ms of each on level 1).
         # Φc as a (3 nfree, r) matrix: XLA:CPU's products with the (nfree, 3, r) array are 5x
         # slower. The barrier materialises x0 and Φc once: fused into the energy's gathers,
-        # their rotations would be recomputed in each (measured 50 against 23 ms a step).
+        # their rotations would be recomputed in each (measured on level 1: 47 against 40 ms
+        # for a step's two energy gradients).
         x0, phi = jax.lax.optimization_barrier((
             positions(model, rb, controls, jnp.zeros(rb.rank, rb.origin.dtype)),
             carried_basis(model, rb, controls).reshape(-1, rb.rank)))
