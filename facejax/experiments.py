@@ -430,20 +430,14 @@ class _Args:
 def _rollout(b, tl, cfg: Config, progress, kind: str):
     """The rollout of ``tl`` with ``[integrator]``: its stepper, and its equilibrium options
     for the neutral start."""
+    from facejax.commands.common import rollout_integrator
     from facejax.simulation import neutral_state, rollout_timeline
 
     fps, duration = cfg.video.fps, cfg.video.duration
     nframe = int(round(duration * fps))
-    build = None
-    if cfg.integrator.kind == "reduced":
-        from facejax.simulation import reduced_build_steps
-
-        build = progress.add_task(f"{kind}: reduced basis and stiffness (cached after the "
-                                  "first run)", total=reduced_build_steps(b.model))
-    integrator = cfg.integrator.integrator(
-        b.model, fps, on_progress=None if build is None else lambda: progress.advance(build))
-    if build is not None:
-        progress.update(build, completed=reduced_build_steps(b.model))
+    integrator = rollout_integrator(
+        progress, b.model, cfg.integrator.kind,
+        lambda tick: cfg.integrator.integrator(b.model, fps, on_progress=tick), f"{kind}: ")
     task = progress.add_task(f"{kind}: rollout ({cfg.integrator.kind}), {nframe} frames",
                              total=nframe)
     try:

@@ -50,23 +50,13 @@ from facejax.tissue.sparse import block_matvec
 
 
 class Integrator(eqx.Module):
-    """A time stepper: ``step(model, carry, controls) -> carry`` on a carry that holds the
-    :class:`FaceState` (the state itself, unless the integrator carries more, as
-    :class:`facejax.reduced_dynamics.ReducedImplicitEuler` does its reduced coordinates).
+    """A time stepper: ``step(model, state, controls) -> state``.
 
-    ``min_chunk_frames``: the fewest frames worth one call of :func:`advance` when a rollout
+    ``min_chunk_frames``: the fewest frames worth one call of :func:`simulate` when a rollout
     is run in chunks for progress (a call has a fixed cost, ~35 ms on level 1, that only
-    matters to a stepper this fast)."""
+    matters to a stepper as fast as :class:`facejax.reduced_dynamics.ReducedImplicitEuler`)."""
 
     min_chunk_frames: ClassVar[int] = 1
-
-    def begin(self, model: FaceModel, state: FaceState):
-        """The carry that starts a rollout at ``state``."""
-        return state
-
-    def state_of(self, carry) -> FaceState:
-        """The :class:`FaceState` in a carry."""
-        return carry
 
 
 class ExplicitEuler(Integrator):
@@ -405,33 +395,21 @@ def simulate(
       the final state and the trajectory sampled once per frame.
     """
 
-    carry, traj = advance(model, integrator.begin(model, state0), controls, integrator,
-                          substeps, checkpoint)
-    return integrator.state_of(carry), traj
+    def frame(state, frame_controls):
+        def sub(s, _):
+            return integrator.step(model, s, frame_controls), None
 
-
-@eqx.filter_jit
-def advance(model: FaceModel, carry, controls: Controls, integrator, substeps: int = 1,
-            checkpoint: bool = False):
-    """:func:`simulate` from an integrator's carry (``integrator.begin(model, state)``), for
-    rollouts in chunks that keep the integrator's solver memory between them. Returns the final
-    carry and the trajectory."""
-
-    def frame(carry, frame_controls):
-        def sub(c, _):
-            return integrator.step(model, c, frame_controls), None
-
-        carry, _ = jax.lax.scan(sub, carry, None, length=substeps)
-        return carry, None
+        state, _ = jax.lax.scan(sub, state, None, length=substeps)
+        return state, None
 
     frame_fn = jax.checkpoint(frame) if checkpoint else frame
 
-    def body(carry, frame_controls):
-        carry, _ = frame_fn(carry, frame_controls)
-        state = _check_finite(integrator.state_of(carry))
-        return carry, (state.x, state.t, state.a)
+    def body(state, frame_controls):
+        state, _ = frame_fn(state, frame_controls)
+        state = _check_finite(state)
+        return state, (state.x, state.t, state.a)
 
-    final, (xs, ts, acts) = jax.lax.scan(body, carry, controls)
+    final, (xs, ts, acts) = jax.lax.scan(body, state0, controls)
     return final, Trajectory(x=xs, t=ts, a=acts)
 
 

@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from facejax.controls import NCONTROL, face_controls
 from facejax.face import (
     Controls,
     FaceModel,
@@ -49,19 +50,7 @@ from facejax.face import (
     potential_energy,
 )
 from facejax.integrate import _MAX_HALVINGS, Integrator, step_dissipation
-from facejax.reduced import (
-    ReducedBasis,
-    positions,
-    uncarry,
-)
-
-
-class ReducedCarry(eqx.Module):
-    """A reduced rollout's carry: the full ``state`` and ``q`` (r,) m, its reduced
-    coordinates."""
-
-    state: FaceState
-    q: jax.Array
+from facejax.reduced import ReducedBasis, coupling_columns, positions, snapshot_count, uncarry
 
 
 class ReducedImplicitEuler(Integrator):
@@ -95,19 +84,16 @@ class ReducedImplicitEuler(Integrator):
     cg_steps: int = 30
     cg_rtol: float = 1e-5
 
-    def begin(self, model: FaceModel, state: FaceState) -> ReducedCarry:
-        """The carry at ``state``: its positions projected onto the subspace (exact when they
-        lie in it, as the neutral state and every state of a reduced rollout do)."""
+    def coordinates(self, model: FaceModel, state: FaceState) -> jax.Array:
+        """(r,) m: ``state``'s positions projected onto the subspace (exact for the neutral
+        state and every state of a reduced rollout, which lie in it)."""
         y = uncarry(model, state.x, state.pose) - self.rb.origin
-        q = y.reshape(-1) @ self.rb.basis.reshape(-1, self.rb.rank)
-        return ReducedCarry(state, q)
+        return y.reshape(-1) @ self.rb.basis.reshape(-1, self.rb.rank)
 
-    def state_of(self, carry: ReducedCarry) -> FaceState:
-        return carry.state
-
-    def step(self, model: FaceModel, carry: ReducedCarry, controls: Controls) -> ReducedCarry:
+    def step(self, model: FaceModel, state: FaceState, controls: Controls) -> FaceState:
         dt = self.dt
-        state, controls = advance_activation(model, carry.state, controls, dt)
+        q_prev = self.coordinates(model, state)
+        state, controls = advance_activation(model, state, controls, dt)
         rb = self.rb
         # x(q) = x0 + Φc q for this step's pose: carrying the modes once per step keeps the
         # rotation out of the energy evaluations (~5 ms of each on level 1).
@@ -120,21 +106,21 @@ class ReducedImplicitEuler(Integrator):
             carried_basis(model, rb, controls).reshape(-1, rb.rank)))
         xhat = state.x + dt * state.v
         b = (model.node_mass[:, None] * (xhat - x0)).reshape(-1) @ phi
-        args = (model, controls, x0, phi, b, carry.q, self.mass, self.damping)
+        args = (model, controls, x0, phi, b, q_prev, self.mass, self.damping)
         opts = (dt, self.iterations, self.tol, self.cg_steps, self.cg_rtol)
         # (Starting from qₙ, not an extrapolation: an inexact solve from a guess with more
         # momentum than qₙ let a smile run away on level 1.)
-        matrices = jax.lax.stop_gradient((self.newton_matrix(controls), self.neutral_inverse))
-        q = _solve_step(args, jax.lax.stop_gradient(carry.q), matrices, opts)
+        matrices = jax.lax.stop_gradient((self.newton_matrix(model, controls),
+                                          self.neutral_inverse))
+        q = _solve_step(args, jax.lax.stop_gradient(q_prev), matrices, opts)
         x = x0 + (phi @ q).reshape(x0.shape)
-        state = state.replace(x=x, v=(x - state.x) / dt, t=state.t + dt,
-                              pose=kinematic_pose(controls))
-        return ReducedCarry(state, q)
+        return state.replace(x=x, v=(x - state.x) / dt, t=state.t + dt,
+                             pose=kinematic_pose(controls))
 
-    def newton_matrix(self, controls: Controls) -> jax.Array:
+    def newton_matrix(self, model: FaceModel, controls: Controls) -> jax.Array:
         """(r, r) N/m: the step Hessian estimated for ``controls``."""
         u = jnp.clip(jnp.concatenate([controls.activation, kinematic_pose(controls)])
-                     / _control_range(controls.activation.shape[0]), 0.0, 1.0)
+                     / _control_range(model), 0.0, 1.0)
         weights = jnp.concatenate([jnp.minimum(u, 0.5), jnp.maximum(u - 0.5, 0.0)]) * 2.0
         return self.step_hessian + (weights @ self.stiffness_slopes).reshape(
             self.step_hessian.shape)
@@ -241,11 +227,18 @@ def _solve_step_jvp(opts, primals, tangents):
     return q, jax.lax.custom_linear_solve(hvp, -rhs, solve, symmetric=True)
 
 
-def _control_range(nmuscle: int) -> np.ndarray:
-    """(nmuscle + 3,) the full range of each control of :func:`control_stiffness`."""
-    from facejax.controls import JAW_OPEN_MAX
+def _control_range(model: FaceModel) -> np.ndarray:
+    """(nmuscle + 3,) the upper bound of each control of :func:`control_stiffness`, in the
+    order of :func:`facejax.reduced.coupling_columns` (the muscles, then jaw and lids)."""
+    from facejax.controls import control_bounds
 
-    return np.concatenate([np.ones(nmuscle), [JAW_OPEN_MAX, 1.0, 1.0]])
+    return control_bounds()[1][coupling_columns(model)]
+
+
+def build_steps(model: FaceModel) -> int:
+    """How many progress ticks building the basis and :func:`control_stiffness` of ``model``
+    takes when nothing is cached."""
+    return snapshot_count(model) + len(coupling_columns(model))
 
 
 def control_stiffness(model: FaceModel, rb: ReducedBasis, on_control=None) -> np.ndarray:
@@ -259,25 +252,19 @@ def control_stiffness(model: FaceModel, rb: ReducedBasis, on_control=None) -> np
     hess = eqx.filter_jit(reduced_hessian)
     solve = eqx.filter_jit(solve_reduced)
     k0 = hess(model, rb, Controls.zeros(model), jnp.zeros(rb.rank, dtype))
-    span = _control_range(model.muscles.nmuscle)
-    out = np.zeros((len(span), 2, rb.rank, rb.rank), np.float32)
-    for k, top in enumerate(span):
+    columns = coupling_columns(model)
+    out = np.zeros((len(columns), 2, rb.rank, rb.rank), np.float32)
+    for k, (column, top) in enumerate(zip(columns, _control_range(model), strict=True)):
         q = jnp.zeros(rb.rank, dtype)
         for j, level in enumerate((0.5, 1.0)):
-            u = np.zeros(len(span))
-            u[k] = level * top
-            c = _controls_of(model, jnp.asarray(u, dtype))
+            u = np.zeros(NCONTROL)
+            u[column] = level * top
+            c = face_controls(model, u)
             q = solve(model, rb, c, q, ReducedSolver())
             out[k, j] = np.asarray(hess(model, rb, c, q) - k0)
         if on_control is not None:
             on_control()
     return 0.5 * (out + np.swapaxes(out, -1, -2))
-
-
-def _controls_of(model: FaceModel, u: jax.Array) -> Controls:
-    """The :class:`Controls` of (activations..., jaw, eyelid l, eyelid r)."""
-    n = model.muscles.nmuscle
-    return Controls.zeros(model).replace(activation=u[:n], jaw=u[n], eyelid=u[n + 1:])
 
 
 def reduced_integrator(model: FaceModel, rb: ReducedBasis, dt: float,

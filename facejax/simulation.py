@@ -28,8 +28,8 @@ from facejax.integrate import (
     EquilibriumSolver,
     ExplicitEuler,
     ImplicitEuler,
-    advance,
     equilibrium,
+    simulate,
     stable_time_step,
 )
 
@@ -60,7 +60,7 @@ def make_integrator(model: FaceModel, name: str, fps: float, substeps: int = 1,
     """(integrator, substeps) for frame rate ``fps``: implicit Euler at the frame step split
     into ``substeps``; ``reduced``, the same in the face's reduced subspace
     (:mod:`facejax.reduced_dynamics`; its basis and control stiffness are built on first use
-    and cached, ``on_progress()`` ticking :func:`reduced_build_steps` times); or explicit Euler
+    and cached, ``on_progress()`` ticking ``reduced_dynamics.build_steps`` times); or explicit Euler
     at the largest stable step that divides the frame evenly (at least ``substeps`` of them).
     The Newton/CG options are the implicit one's, ``reduced_iterations`` the reduced one's
     Newton iterations per step."""
@@ -84,14 +84,6 @@ def make_integrator(model: FaceModel, name: str, fps: float, substeps: int = 1,
         return ExplicitEuler(frame_dt / sub), sub
     raise FacejaxError(
         f"integrator: expected 'implicit', 'reduced' or 'explicit', got {name!r}")
-
-
-def reduced_build_steps(model: FaceModel) -> int:
-    """How many times building the ``reduced`` integrator ticks ``on_progress`` (when nothing
-    is cached)."""
-    from facejax.reduced import snapshot_count
-
-    return snapshot_count(model) + model.muscles.nmuscle + 3
 
 
 def chunk_length(nframe: int, chunks: int = 15, minimum: int = 1) -> int:
@@ -127,10 +119,9 @@ def rollout_timeline(model: FaceModel, timeline: Timeline, fps: float,
     skin = [np.asarray(skin_positions(model, state.x), np.float64)]
     acts = [np.asarray(state.a, np.float64)]
     chunk = chunk_length(nframe, minimum=integ.min_chunk_frames)
-    carry = integ.begin(model, state)
     for k0 in range(1, nframe + 1, chunk):
         ctrl = face_controls_sequence(model, jax.numpy.asarray(values[k0:k0 + chunk], dtype))
-        carry, traj = advance(model, carry, ctrl, integ, substeps)
+        state, traj = simulate(model, state, ctrl, integ, substeps)
         x = np.asarray(traj.x)
         skin.extend(np.asarray(x[:, : model.nvert], np.float64))
         acts.extend(np.asarray(traj.a, np.float64))
@@ -139,7 +130,7 @@ def rollout_timeline(model: FaceModel, timeline: Timeline, fps: float,
     skin = np.stack(skin)
     if not np.all(np.isfinite(skin)):
         raise FacejaxError("simulation diverged (non-finite positions); try a higher --fps")
-    return Clip(times, values, np.stack(acts), skin, integ.state_of(carry))
+    return Clip(times, values, np.stack(acts), skin, state)
 
 
 def static_pose(model: FaceModel, controls: np.ndarray, x0=None,

@@ -22,6 +22,7 @@ Targets on this 2-core CPU: real-time factor ≥ 1 and render ≥ 30 fps.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 from facejax.xla_flags import set_xla_cpu_flags
@@ -69,10 +70,10 @@ def main(argv=None) -> int:
     disp = np.linalg.norm(clip.skin - clip.skin[0], axis=-1).max()
     res["smile_skin_disp_max_mm"] = float(1e3 * disp)
     t = time.perf_counter()
-    make_integrator(model, "reduced", fps)  # basis and stiffness: cached after the first run
+    reduced, _ = make_integrator(model, "reduced", fps)  # basis, stiffness: cached after one run
     res["reduced_setup_s"] = time.perf_counter() - t
     for iters, suffix in ((1, ""), (2, "2")):
-        integ = make_integrator(model, "reduced", fps, reduced_iterations=iters)
+        integ = (dataclasses.replace(reduced, iterations=iters), 1)
         rollout_timeline(model, tl, fps, args.seconds, integ, start=neutral)  # compiles
         # Every frame timed (the onset costs more Newton work than the hold), chunks included.
         t = time.perf_counter()

@@ -117,6 +117,22 @@ def diverged(err: Exception) -> FacejaxError:
     return FacejaxError(f"simulation failed: {first}")
 
 
+def rollout_integrator(prog, model, kind: str, make, label: str = ""):
+    """``make(on_progress)``: the rollout's ``(integrator, substeps)``, with a task on the
+    progress display ``prog`` while the ``reduced`` integrator's basis and control stiffness
+    are built (they tick only when not cached)."""
+    if kind != "reduced":
+        return make(None)
+    from facejax.reduced_dynamics import build_steps
+
+    total = build_steps(model)
+    task = prog.add_task(f"{label}reduced basis and stiffness (cached after the first run)",
+                         total=total)
+    integrator = make(lambda: prog.advance(task))
+    prog.update(task, completed=total)
+    return integrator
+
+
 def progress(console):
     from rich.progress import (
         BarColumn,

@@ -23,7 +23,14 @@ import json
 import time
 from pathlib import Path
 
-from facejax.commands.common import check_out, positive_number, progress, versions, write_png
+from facejax.commands.common import (
+    check_out,
+    positive_number,
+    progress,
+    rollout_integrator,
+    versions,
+    write_png,
+)
 from facejax.commands.face import add_face_arguments, build, face_spec, figures
 from facejax.errors import FacejaxError
 
@@ -121,7 +128,7 @@ def cmd_simulate(args) -> int:
     from rich.console import Console
 
     from facejax.atomic import atomic_path, write_json
-    from facejax.simulation import rollout_timeline
+    from facejax.simulation import make_integrator, rollout_timeline
 
     spec = face_spec(args)
     if not 64 <= args.size <= 2048:
@@ -142,15 +149,9 @@ def cmd_simulate(args) -> int:
         b = build(spec)
         timings["build_s"] = sum(b.times.values())
         prog.update(task, total=1, completed=1)
-        integrator = args.integrator
-        if integrator == "reduced":
-            from facejax.simulation import make_integrator, reduced_build_steps
-
-            task = prog.add_task("reduced basis and stiffness (cached after the first run)",
-                                 total=reduced_build_steps(b.model))
-            integrator = make_integrator(b.model, "reduced", fps,
-                                         on_progress=lambda: prog.advance(task))
-            prog.update(task, completed=reduced_build_steps(b.model))
+        integrator = rollout_integrator(
+            prog, b.model, args.integrator,
+            lambda tick: make_integrator(b.model, args.integrator, fps, on_progress=tick))
         task = prog.add_task(f"rollout ({args.integrator}), {nframe} frames", total=nframe)
         t = time.perf_counter()
         try:
