@@ -63,8 +63,29 @@ def _activation_rmse(u, truth, unidentifiable):
     return float(np.sqrt(np.mean((u[:, keep] - act[: len(u), keep]) ** 2)))
 
 
+def _unmet(seed, reason, *marks):
+    return pytest.param(seed, marks=[*marks, pytest.mark.xfail(reason="target not met: " + reason,
+                                                               strict=True)])
+
+
+# Seeds 3301, 5867 and 8443 were drawn fresh on 2026-12-19 to check the targets on clips nobody
+# tuned on, and measured once, with no change to the simulator, tracker or fit since. Started
+# from the true activations, the fit of 5867 returns to the same answer: the truth is not the
+# minimum of its cost, because the reduced subspace misses part of the lattice's response to
+# strong co-activations around the mouth (levator labii superioris, depressor anguli oris and
+# mentalis at 0.6-0.9 together), and other activations fit the points to 0.2-0.3 px.
+_FRESH_NOISE_FREE = (
+    _unmet(3301, "measured 0.070 (levator labii superioris against its alaeque nasi "
+           "neighbour)", pytest.mark.slow),
+    _unmet(5867, "measured 0.093 (mentalis and levator labii superioris low)",
+           pytest.mark.slow),
+    _unmet(8443, "measured 0.038", pytest.mark.slow),
+)
+
+
 @pytest.mark.parametrize("seed", [2031, pytest.param(4177, marks=pytest.mark.slow),
-                                  pytest.param(7019, marks=pytest.mark.slow)])
+                                  pytest.param(7019, marks=pytest.mark.slow),
+                                  *_FRESH_NOISE_FREE])
 def test_noise_free_landmarks_recover_activations(tmp_path, seed):
     """Projected ground-truth points: activation RMSE <= 0.03, mean residual <= 0.3 px."""
     from facejax.fit.io import read_features, read_truth
@@ -80,13 +101,20 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
 
 
 @pytest.mark.slow  # renders, tracks and fits a clip: minutes on 2 cores
-@pytest.mark.parametrize("seed", [4177, pytest.param(7019, marks=pytest.mark.xfail(
-    reason="target not met: measured 0.065 (seed 7019: AU1+AU4+AU9; seed 4177 gives 0.050) "
-           "with the points fitted as the tracker's window averages (0.110 as single "
-           "vertices). What is left is the midline: procerus is split 0.07 / 0.50 right / left "
-           "against 0.40 each, and the nose muscles come out low (nasalis 0.16 against 0.37: "
-           "the nose skin slides under AU9 with too little albedo texture to follow)",
-    strict=True))])
+@pytest.mark.parametrize("seed", [
+    4177,
+    _unmet(7019, "measured 0.065 (AU1+AU4+AU9) with the points fitted as the tracker's "
+           "window averages (0.110 as single vertices). What is left is the midline: procerus "
+           "is split 0.07 / 0.50 right / left against 0.40 each, and the nose muscles come out "
+           "low (nasalis 0.16 against 0.37: the nose skin slides under AU9 with too little "
+           "albedo texture to follow)"),
+    # The fresh seeds of _FRESH_NOISE_FREE.
+    _unmet(3301, "measured 0.088: levator labii superioris and its alaeque nasi neighbour "
+           "are confused (0.53 / 0.51 right against 0.85 / 0.0)"),
+    _unmet(5867, "measured 0.128: the chin is tracked at a third of its motion (gnathion "
+           "5 px off at confidence 0.73), so mentalis comes out 0.32-0.40 against 0.81"),
+    _unmet(8443, "measured 0.062: zygomaticus major right 0.49 against 0.73"),
+])
 def test_tracked_video_features_recover_activations(tmp_path, seed):
     """Features tracked from the rendered video: activation RMSE <= 0.06 (the points are
     fitted as what the tracker measures, the window-weighted average of the skin's motion)."""
