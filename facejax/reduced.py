@@ -50,7 +50,7 @@ from facejax.muscles.facial import muscle_energies
 from facejax.stiffness import projected_hessian
 from facejax.tissue import forces as tf
 
-BASIS_VERSION = 2
+BASIS_VERSION = 1
 _FIELDS = ("origin", "basis", "singular", "stiffness_inv")
 
 
@@ -292,18 +292,6 @@ def _snapshot_controls(model: FaceModel) -> np.ndarray:
         u = np.zeros(n)
         u[i] = 1.0
         rows.append(u)
-    # Each left/right pair together, at half and full activation: the two halves of a muscle
-    # near the midline pull the same skin (the upper lip, the chin), so a bilateral response is
-    # not the sum of the one-sided ones. Without these, levator labii superioris at 0.85 on
-    # both sides was 1.7 mm off the full equilibrium on level 0 (0.05 mm with them), and
-    # fitting came back to wrong activations even when started from the true ones.
-    names = CONTROL_NAMES[: model.muscles.nmuscle]
-    for i, name in enumerate(names):
-        if name.endswith("_l") and name[:-2] + "_r" in names:
-            for level in (0.5, 1.0):
-                u = np.zeros(n)
-                u[[i, names.index(name[:-2] + "_r")]] = level
-                rows.append(u)
     jaw = CONTROL_NAMES.index("jaw_open")
     for f in (0.3, 0.6, 1.0):
         u = np.zeros(n)
