@@ -18,9 +18,10 @@ one, or :func:`tangent_stiffness_inv` at a nearby state), back-tracked on the en
 differentiated by the implicit function theorem (one small CG solve per tangent).
 
 The basis comes from full-model snapshots (:func:`build_basis`): the static response of every
-control alone at full strength, the six basic expressions, jaw and lid positions, and the
-linear responses (tangents) to every control at neutral, compressed by SVD. It is built once
-per face (a minute on level 0) and cached on disk (:func:`load_or_build_basis`).
+control alone at full strength, each left/right muscle pair together, the six basic
+expressions, jaw and lid positions, and the linear responses (tangents) to every control at
+neutral, compressed by SVD. It is built once per face (~1.5 minutes on level 0, 2 cores) and
+cached on disk (:func:`load_or_build_basis`).
 :func:`subspace_error` measures the restriction against the full solve.
 """
 
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
 
@@ -40,6 +42,7 @@ from facejax.face import (
     Controls,
     FaceModel,
     _hinge,
+    kinematic_guess,
     kinematic_pose,
     muscle_anchors,
     potential_energy,
@@ -50,7 +53,7 @@ from facejax.muscles.facial import muscle_energies
 from facejax.stiffness import projected_hessian
 from facejax.tissue import forces as tf
 
-BASIS_VERSION = 1
+BASIS_VERSION = 2
 _FIELDS = ("origin", "basis", "singular", "stiffness_inv")
 
 
@@ -292,6 +295,18 @@ def _snapshot_controls(model: FaceModel) -> np.ndarray:
         u = np.zeros(n)
         u[i] = 1.0
         rows.append(u)
+    # Each left/right pair together, at half and full activation: the two halves of a muscle
+    # near the midline pull the same skin (the upper lip, the chin), so a bilateral response is
+    # not the sum of the one-sided ones. Without these, levator labii superioris at 0.85 on
+    # both sides was 1.7 mm off the full equilibrium on level 0 (0.05 mm with them), and
+    # fitting came back to wrong activations even when started from the true ones.
+    names = CONTROL_NAMES[: model.muscles.nmuscle]
+    for i, name in enumerate(names):
+        if name.endswith("_l") and name[:-2] + "_r" in names:
+            for level in (0.5, 1.0):
+                u = np.zeros(n)
+                u[[i, names.index(name[:-2] + "_r")]] = level
+                rows.append(u)
     jaw = CONTROL_NAMES.index("jaw_open")
     for f in (0.3, 0.6, 1.0):
         u = np.zeros(n)
@@ -318,11 +333,20 @@ def build_basis(model: FaceModel, max_rank: int = 96, rtol: float = 2e-4,
     full = EquilibriumSolver(newton_steps=16, tol=1e-8, cg_rtol=1e-3, cg_max_steps=300)
     neutral = equilibrium(model, Controls.zeros(model), solver=EquilibriumSolver())
     origin = neutral.x
+    nmuscle = model.muscles.nmuscle
+    single = np.zeros((nmuscle, *origin.shape))  # each muscle's response at full strength
     snaps = []
     for u in _snapshot_controls(model):
         c = face_controls(model, jnp.asarray(u, dtype))
-        x = equilibrium(model, c, solver=full).x
-        snaps.append(np.asarray(uncarry(model, x, kinematic_pose(c)) - origin).ravel())
+        # Started from the neutral face plus the superposed one-sided responses already
+        # solved (the singles come first), each solve needs fewer Newton steps (~20% less
+        # build time on level 0) and converges to the same equilibrium.
+        guess = origin + jnp.asarray(np.tensordot(u[:nmuscle], single, 1), dtype)
+        y = uncarry(model, equilibrium(model, c, kinematic_guess(model, c, guess), full).x,
+                    kinematic_pose(c)) - origin
+        if np.count_nonzero(u) == 1 and np.argmax(u) < nmuscle and u.max() == 1.0:
+            single[np.argmax(u)] = np.asarray(y)
+        snaps.append(np.asarray(y).ravel())
         if on_snapshot is not None:
             on_snapshot()
 
@@ -381,21 +405,49 @@ def load_or_build_basis(model: FaceModel, on_snapshot=None, cache: bool = True) 
     """:func:`build_basis`, cached on disk by :func:`model_key` (written atomically)."""
     from facejax.atomic import atomic_path
 
+    if not cache:
+        return build_basis(model, on_snapshot=on_snapshot)
     path = cache_dir() / "reduced" / f"{model_key(model)}.npz"
     dtype = model.rest.dtype
-    if cache and path.exists():
+
+    def load():
         try:
             with np.load(path) as z:
                 return ReducedBasis(*(jnp.asarray(z[k], dtype) for k in _FIELDS))
         except (OSError, KeyError, ValueError):
-            pass  # a damaged cache file is rebuilt
-    rb = build_basis(model, on_snapshot=on_snapshot)
-    if cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **{k: np.asarray(getattr(rb, k)) for k in _FIELDS})
+            return None  # missing or damaged: (re)built
+
+    rb = load()
+    if rb is not None:
+        return rb
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # One build per face at a time: processes that ask for the same basis together (parallel
+    # runs, test workers) wait for the first one's file instead of each building it.
+    with _exclusive(path.with_suffix(".lock")):
+        rb = load()
+        if rb is None:
+            rb = build_basis(model, on_snapshot=on_snapshot)
+            with atomic_path(path) as tmp:
+                with open(tmp, "wb") as fh:
+                    np.savez(fh, **{k: np.asarray(getattr(rb, k)) for k in _FIELDS})
     return rb
+
+
+@contextmanager
+def _exclusive(lock_path: Path):
+    """Hold an exclusive advisory lock on ``lock_path`` (POSIX ``flock``; a no-op where the
+    platform has none)."""
+    try:
+        import fcntl
+    except ImportError:  # Windows: concurrent builds each write the same file atomically
+        yield
+        return
+    with open(lock_path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def subspace_error(model: FaceModel, rb: ReducedBasis, controls: np.ndarray,

@@ -107,6 +107,36 @@ def test_coarse_preconditioner_leaves_the_full_equilibrium_unchanged(patch_model
     assert float(jnp.max(jnp.abs(two_level - plain))) < 1e-8
 
 
+def test_concurrent_requests_for_an_uncached_basis_build_it_once(tmp_path, monkeypatch):
+    """Two callers (test workers, parallel runs) asking for the same face's basis at once:
+    one builds it, the other waits and loads the first one's file."""
+    import threading
+    import time
+
+    class Tiny(eqx.Module):
+        rest: jax.Array
+
+    builds = []
+
+    def slow_build(model, on_snapshot=None):
+        builds.append(threading.get_ident())
+        time.sleep(0.5)
+        return R.ReducedBasis(model.rest, jnp.ones((2, 3, 1)), jnp.ones(1), jnp.eye(1))
+
+    monkeypatch.setenv("FACEJAX_CACHE", str(tmp_path))
+    monkeypatch.setattr(R, "build_basis", slow_build)
+    model, got = Tiny(jnp.arange(6.0).reshape(2, 3)), []
+    workers = [threading.Thread(target=lambda: got.append(R.load_or_build_basis(model)))
+               for _ in range(2)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    assert len(builds) == 1 and len(got) == 2
+    assert all(np.array_equal(b.origin, model.rest) and b.rank == 1 for b in got)
+    assert (tmp_path / "reduced" / f"{R.model_key(model)}.npz").is_file()
+
+
 def test_uncarry_inverts_carry_with_jaw_and_lids():
     from facejax.mesh import generic_face
 

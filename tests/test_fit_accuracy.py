@@ -69,23 +69,17 @@ def _unmet(seed, reason, *marks):
 
 
 # Seeds 3301, 5867 and 8443 were drawn fresh on 2026-12-19 to check the targets on clips nobody
-# tuned on, and measured once, with no change to the simulator, tracker or fit since. Started
-# from the true activations, the fit of 5867 returns to the same answer: the truth is not the
-# minimum of its cost, because the reduced subspace misses part of the lattice's response to
-# strong co-activations around the mouth (levator labii superioris, depressor anguli oris and
-# mentalis at 0.6-0.9 together), and other activations fit the points to 0.2-0.3 px.
-_FRESH_NOISE_FREE = (
-    _unmet(3301, "measured 0.070 (levator labii superioris against its alaeque nasi "
-           "neighbour)", pytest.mark.slow),
-    _unmet(5867, "measured 0.093 (mentalis and levator labii superioris low)",
-           pytest.mark.slow),
-    _unmet(8443, "measured 0.038", pytest.mark.slow),
-)
+# had tuned on. Measured once, they missed the noise-free target (0.070, 0.093, 0.038): started
+# from the true activations, the fit returned to the same wrong answer, because the reduced
+# basis then held no bilateral snapshots and missed the lattice's response to both halves of a
+# midline muscle (levator labii superioris at 0.85 on both sides: 1.7 mm). With each left/right
+# pair's snapshots in the basis they give 0.009 / 0.028 / 0.018; 6133 and 9029, drawn after that
+# change and measured once, check it.
+_FRESH = tuple(pytest.param(s, marks=pytest.mark.slow) for s in (3301, 5867, 8443, 6133, 9029))
 
 
 @pytest.mark.parametrize("seed", [2031, pytest.param(4177, marks=pytest.mark.slow),
-                                  pytest.param(7019, marks=pytest.mark.slow),
-                                  *_FRESH_NOISE_FREE])
+                                  pytest.param(7019, marks=pytest.mark.slow), *_FRESH])
 def test_noise_free_landmarks_recover_activations(tmp_path, seed):
     """Projected ground-truth points: activation RMSE <= 0.03, mean residual <= 0.3 px."""
     from facejax.fit.io import read_features, read_truth
@@ -102,18 +96,14 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
 
 @pytest.mark.slow  # renders, tracks and fits a clip: minutes on 2 cores
 @pytest.mark.parametrize("seed", [
-    4177,
-    _unmet(7019, "measured 0.065 (AU1+AU4+AU9) with the points fitted as the tracker's "
-           "window averages (0.110 as single vertices). What is left is the midline: procerus "
-           "is split 0.07 / 0.50 right / left against 0.40 each, and the nose muscles come out "
-           "low (nasalis 0.16 against 0.37: the nose skin slides under AU9 with too little "
-           "albedo texture to follow)"),
-    # The fresh seeds of _FRESH_NOISE_FREE.
-    _unmet(3301, "measured 0.088: levator labii superioris and its alaeque nasi neighbour "
-           "are confused (0.53 / 0.51 right against 0.85 / 0.0)"),
-    _unmet(5867, "measured 0.128: the chin is tracked at a third of its motion (gnathion "
-           "5 px off at confidence 0.73), so mentalis comes out 0.32-0.40 against 0.81"),
-    _unmet(8443, "measured 0.062: zygomaticus major right 0.49 against 0.73"),
+    4177, 7019,  # 0.052, 0.050 (7019 gave 0.065 before the bilateral snapshots)
+    6133, 9029,  # 0.041, 0.035
+    # The other fresh seeds, measured with the bilateral snapshots (0.088, 0.128 and 0.062
+    # before them):
+    _unmet(3301, "measured 0.064: levator labii superioris right comes out 0.46 against 0.85"),
+    _unmet(5867, "measured 0.111: the chin is tracked at a third of its motion (gnathion "
+           "5 px off at confidence 0.73), so mentalis comes out 0.37-0.39 against 0.81"),
+    _unmet(8443, "measured 0.064: zygomaticus major right 0.48 against 0.73, frontalis high"),
 ])
 def test_tracked_video_features_recover_activations(tmp_path, seed):
     """Features tracked from the rendered video: activation RMSE <= 0.06 (the points are
