@@ -339,8 +339,8 @@ def build_basis(model: FaceModel, max_rank: int = 96, rtol: float = 2e-4,
     for u in _snapshot_controls(model):
         c = face_controls(model, jnp.asarray(u, dtype))
         # Started from the neutral face plus the superposed one-sided responses already
-        # solved (the singles come first), each solve needs fewer Newton steps (~20% less
-        # build time on level 0) and converges to the same equilibrium.
+        # solved (the singles come first), a solve takes ~20 % less time on level 0 and
+        # reaches the same equilibrium (to 2e-8 m).
         guess = origin + jnp.asarray(np.tensordot(u[:nmuscle], single, 1), dtype)
         y = uncarry(model, equilibrium(model, c, kinematic_guess(model, c, guess), full).x,
                     kinematic_pose(c)) - origin
