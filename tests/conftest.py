@@ -15,6 +15,25 @@ import pytest  # noqa: E402
 warnings.filterwarnings("ignore", message=".*JAXopt.*")
 jax.config.update("jax_enable_x64", True)
 
+
+def _shared_compilation_cache() -> str:
+    """One persistent XLA compilation cache for the whole run: the xdist workers and the
+    notebook and CLI subprocesses the tests start compile many of the same programs (the
+    level-0 face's equilibrium and fit, ~30 s each), so each is compiled once. The controller
+    makes the folder before it starts the workers, which inherit the variable."""
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        import atexit
+        import shutil
+        import tempfile
+
+        path = tempfile.mkdtemp(prefix="facejax-test-xla-")
+        atexit.register(shutil.rmtree, path, ignore_errors=True)
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = path
+    return os.environ["JAX_COMPILATION_CACHE_DIR"]
+
+
+jax.config.update("jax_compilation_cache_dir", _shared_compilation_cache())
+
 SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "reference")
 
 
