@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
 
@@ -336,7 +335,7 @@ def build_basis(model: FaceModel, max_rank: int = 96, rtol: float = 2e-4,
     nmuscle = model.muscles.nmuscle
     single = np.zeros((nmuscle, *origin.shape))  # each muscle's response at full strength
     snaps = []
-    for u in _snapshot_controls(model):
+    for k, u in enumerate(_snapshot_controls(model)):
         c = face_controls(model, jnp.asarray(u, dtype))
         # Started from the neutral face plus the superposed one-sided responses already
         # solved (the singles come first), a solve takes ~20 % less time on level 0 and
@@ -344,8 +343,8 @@ def build_basis(model: FaceModel, max_rank: int = 96, rtol: float = 2e-4,
         guess = origin + jnp.asarray(np.tensordot(u[:nmuscle], single, 1), dtype)
         y = uncarry(model, equilibrium(model, c, kinematic_guess(model, c, guess), full).x,
                     kinematic_pose(c)) - origin
-        if np.count_nonzero(u) == 1 and np.argmax(u) < nmuscle and u.max() == 1.0:
-            single[np.argmax(u)] = np.asarray(y)
+        if k < nmuscle:  # muscle k alone at full strength
+            single[k] = np.asarray(y)
         snaps.append(np.asarray(y).ravel())
         if on_snapshot is not None:
             on_snapshot()
@@ -402,52 +401,26 @@ def cache_dir() -> Path:
 
 
 def load_or_build_basis(model: FaceModel, on_snapshot=None, cache: bool = True) -> ReducedBasis:
-    """:func:`build_basis`, cached on disk by :func:`model_key` (written atomically)."""
-    from facejax.atomic import atomic_path
+    """:func:`build_basis`, cached on disk by :func:`model_key` (written atomically; one build
+    at a time per face, :func:`facejax.atomic.load_or_build`)."""
+    from facejax.atomic import load_or_build
 
     if not cache:
         return build_basis(model, on_snapshot=on_snapshot)
-    path = cache_dir() / "reduced" / f"{model_key(model)}.npz"
     dtype = model.rest.dtype
 
-    def load():
+    def load(path):
         try:
             with np.load(path) as z:
                 return ReducedBasis(*(jnp.asarray(z[k], dtype) for k in _FIELDS))
         except (OSError, KeyError, ValueError):
             return None  # missing or damaged: (re)built
 
-    rb = load()
-    if rb is not None:
-        return rb
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # One build per face at a time: processes that ask for the same basis together (parallel
-    # runs, test workers) wait for the first one's file instead of each building it.
-    with _exclusive(path.with_suffix(".lock")):
-        rb = load()
-        if rb is None:
-            rb = build_basis(model, on_snapshot=on_snapshot)
-            with atomic_path(path) as tmp:
-                with open(tmp, "wb") as fh:
-                    np.savez(fh, **{k: np.asarray(getattr(rb, k)) for k in _FIELDS})
-    return rb
+    def save(rb, fh):
+        np.savez(fh, **{k: np.asarray(getattr(rb, k)) for k in _FIELDS})
 
-
-@contextmanager
-def _exclusive(lock_path: Path):
-    """Hold an exclusive advisory lock on ``lock_path`` (POSIX ``flock``; a no-op where the
-    platform has none)."""
-    try:
-        import fcntl
-    except ImportError:  # Windows: concurrent builds each write the same file atomically
-        yield
-        return
-    with open(lock_path, "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+    return load_or_build(cache_dir() / "reduced" / f"{model_key(model)}.npz", load,
+                         lambda: build_basis(model, on_snapshot=on_snapshot), save)
 
 
 def subspace_error(model: FaceModel, rb: ReducedBasis, controls: np.ndarray,

@@ -309,24 +309,23 @@ STIFFNESS_VERSION = 1
 def load_or_build_control_stiffness(model: FaceModel, rb: ReducedBasis, on_control=None,
                                     cache: bool = True) -> np.ndarray:
     """:func:`control_stiffness`, cached on disk beside the basis (by the model's key, the
-    basis and :data:`STIFFNESS_VERSION`; written atomically)."""
+    basis and :data:`STIFFNESS_VERSION`; written atomically, one build at a time)."""
     import hashlib
 
-    from facejax.atomic import atomic_path
+    from facejax.atomic import load_or_build
     from facejax.reduced import cache_dir, model_key
 
+    if not cache:
+        return control_stiffness(model, rb, on_control)
     h = hashlib.sha256(f"control-stiffness-v{STIFFNESS_VERSION}".encode())
     h.update(np.ascontiguousarray(np.asarray(rb.basis)).tobytes())
-    path = cache_dir() / "reduced" / f"{model_key(model)}-stiffness-{h.hexdigest()[:12]}.npy"
-    if cache and path.exists():
+
+    def load(path):
         try:
             return np.load(path)
         except (OSError, ValueError):
-            pass  # a damaged cache file is rebuilt
-    out = control_stiffness(model, rb, on_control)
-    if cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as fh:
-                np.save(fh, out)
-    return out
+            return None  # missing or damaged: (re)built
+
+    path = cache_dir() / "reduced" / f"{model_key(model)}-stiffness-{h.hexdigest()[:12]}.npy"
+    return load_or_build(path, load, lambda: control_stiffness(model, rb, on_control),
+                         lambda out, fh: np.save(fh, out))
