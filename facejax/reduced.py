@@ -48,7 +48,7 @@ from facejax.face import (
     rotate_about_axis,
 )
 from facejax.integrate import EquilibriumSolver, backtrack, equilibrium
-from facejax.muscles.facial import muscle_energies
+from facejax.muscles.facial import entry_energies
 from facejax.stiffness import projected_hessian
 from facejax.tissue import forces as tf
 
@@ -207,7 +207,7 @@ def tangent_stiffness_inv(model: FaceModel, rb: ReducedBasis, controls: Controls
     Fitting refreshes it at each frame's warm start:
     ``eqx.tree_at(lambda b: b.stiffness_inv, rb, ...)``.
     Eigenvalues below 1e-3 of the largest are raised to it (a descent direction even where
-    active muscles soften the energy). Assembled by :func:`reduced_hessian` (~80 ms on level 0).
+    active muscles soften the energy). Assembled by :func:`reduced_hessian` (~50 ms on level 0).
     """
     return positive_inverse(reduced_hessian(model, rb, controls, q), 1e-3)
 
@@ -228,7 +228,8 @@ def subspace_jacobian(model: FaceModel, rb: ReducedBasis, controls: Controls) ->
 def reduced_hessian(model: FaceModel, rb: ReducedBasis, controls: Controls,
                     q: jax.Array) -> jax.Array:
     """(r, r) N/m: ∂²Π/∂q² of :func:`reduced_energy` at ``(controls, q)``, assembled element
-    by element (:func:`facejax.stiffness.projected_hessian`; 3× faster than autodiff's)."""
+    by element (:func:`facejax.stiffness.projected_hessian`; ~50 ms on level 0 at r = 96, 5×
+    faster than autodiff's)."""
     return projected_hessian(model, positions(model, rb, controls, q), controls,
                              subspace_jacobian(model, rb, controls))
 
@@ -240,14 +241,16 @@ def control_coupling(model: FaceModel, rb: ReducedBasis, controls: Controls,
 
     With it the equilibrium's implicit Jacobian is ∂q/∂c = −(∂²Π/∂q²)⁻¹ ∂²Π/∂q∂c. Π is linear
     in the activations, so their columns are the reduced gradients of each muscle's own energy
-    (reverse passes through the fibres alone); the jaw and lids move bones and anchors, so
-    theirs are forward derivatives of the whole reduced gradient. ~20 ms on level 0 against
-    ~100 ms for a forward derivative over every control.
+    (one reverse pass through the fibres gives every entry's gradient, summed per muscle); the
+    jaw and lids move bones and anchors, so theirs are forward derivatives of the whole reduced
+    gradient. ~20 ms on level 0 against ~100 ms for a forward derivative over every control.
     """
+    mu = model.muscles
     x = positions(model, rb, controls, q)
     anchor = muscle_anchors(model, controls.jaw)
-    gm = jax.jacrev(lambda y: muscle_energies(model.muscles, y, anchor))(x)  # (nmuscle, nfree, 3)
-    act = jnp.einsum("mnk,nkr->rm", gm, subspace_jacobian(model, rb, controls))
+    ge = jax.grad(lambda y: jnp.sum(entry_energies(mu, y, anchor)))(x[mu.node])  # (ne, 3)
+    per_entry = jnp.einsum("ek,ekr->er", ge, subspace_jacobian(model, rb, controls)[mu.node])
+    act = jax.ops.segment_sum(per_entry, mu.muscle, mu.nmuscle).T
 
     def grad_at(pose):
         c = controls.replace(jaw=pose[0], eyelid=pose[1:])

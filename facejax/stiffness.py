@@ -4,11 +4,14 @@ full, as the block-sparse matrices of the implicit solvers' Newton steps.
 The reduced Hessian of :func:`facejax.reduced.reduced_energy` by forward-over-reverse autodiff
 costs r Hessian–vector products of the whole lattice (~250 ms on level 0, r = 84, 2-core CPU).
 Here every energy term's small local Hessian (3×3 per spring, fibre and contact node, 18×18 per
-prism for volume and transverse shear) is formed directly, applied to its nodes' rows of the
-subspace Jacobian J = ∂x/∂q and scattered onto the nodes, and one dense product Jᵀ (K J)
-finishes it (~80 ms). The same local Hessians scattered into the lattice's block-sparse
-pattern (:mod:`facejax.tissue.sparse`) give ∂²Π/∂x² (:func:`potential_hessian`) and backward
-Euler's step Hessian (:func:`incremental_hessian`), ~0.12 s on level 1.
+prism for volume and transverse shear) is formed directly and scattered into the lattice's
+block-sparse pattern (:mod:`facejax.tissue.sparse`): that is ∂²Π/∂x² (:func:`potential_hessian`,
+~23 ms on level 0) and, with mass and damping, backward Euler's step Hessian
+(:func:`incremental_hessian`, ~0.12 s on level 1). The reduced Hessian Jᵀ (∂²Π/∂x²) J in a
+subspace with Jacobian J = ∂x/∂q is that matrix's product with J, a few nodes at a time
+(:func:`facejax.tissue.sparse.projected_product`): ~50 ms on level 0 at r = 96, where applying
+each element's Hessian to its nodes' rows of J and scattering K J onto the nodes took 125–160 ms
+(the scatter of r-wide rows dominated).
 
 The local energies are the formulas of :func:`facejax.face.potential_energy`'s terms, built from
 the same density functions; ``tests/test_stiffness.py`` checks the assembly against autodiff's
@@ -23,7 +26,7 @@ import jax.numpy as jnp
 from facejax.face import Controls, FaceModel, all_nodes, bone_pose, muscle_anchors
 from facejax.muscles.facial import force_length_integral
 from facejax.tissue import forces as tf
-from facejax.tissue.sparse import assemble
+from facejax.tissue.sparse import assemble, projected_product
 
 
 def _prism_volume_local(p: jax.Array) -> jax.Array:
@@ -125,23 +128,7 @@ def projected_hessian(model: FaceModel, x: jax.Array, controls: Controls,
     Exact up to rounding (the same as autodiff's Hessian of Π(x(q))); gravity and external
     loads are linear in x and contribute nothing. Traceable.
     """
-    r = jf.shape[-1]
-    bone, normal = bone_pose(model, controls)
-    xa = all_nodes(model, x, bone)
-    ja = jnp.concatenate([jf, jnp.zeros((model.nvert, 3, r), jf.dtype)], 0)  # bone: fixed
-
-    # K·J node by node: each element's local Hessian applied to its nodes' rows of J.
-    i, j = model.spring_ij[:, 0], model.spring_ij[:, 1]
-    ws = jnp.einsum("sab,sbr->sar", _spring_hessians(model, xa), ja[j] - ja[i])
-    kj = jax.ops.segment_sum(ws, j, model.nnode) - jax.ops.segment_sum(ws, i, model.nnode)
-    nodes = model.prism_nodes
-    dp = ja[nodes].reshape(nodes.shape[0], 18, r)
-    wp = (_prism_hessians(model, xa) @ dp).reshape(-1, 3, r)
-    kj = kj + jax.ops.segment_sum(wp, nodes.reshape(-1), model.nnode)
-    kj = kj[: model.nfree]
-
-    kj = kj + jnp.einsum("nab,nbr->nar", node_hessians(model, x, controls, bone, normal), jf)
-    h = jf.reshape(-1, r).T @ kj.reshape(-1, r)
+    h = projected_product(model.hessian.cols, potential_hessian(model, x, controls), jf)
     return 0.5 * (h + h.T)
 
 

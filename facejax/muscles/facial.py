@@ -158,18 +158,27 @@ def force_length_integral(s):
     return half * jnp.sum(jnp.asarray(_GL_W, s.dtype) * hill.dgf_active_force_length(t), -1)
 
 
-def fibre_lengths(muscles: FacialMuscles, x: jax.Array, anchor: jax.Array) -> jax.Array:
-    """(ne,) m: each entry's fibre length for free-node positions ``x`` (nfree, 3)."""
-    d = x[muscles.node] - anchor
+def fibre_lengths(muscles: FacialMuscles, y: jax.Array, anchor: jax.Array) -> jax.Array:
+    """(ne,) m: each entry's fibre length, its insertion node at ``y`` (ne, 3)."""
+    d = y - anchor
     return jnp.sqrt(jnp.sum(muscles.metric * d * d, axis=1) + 1e-24)
+
+
+def entry_energies(muscles: FacialMuscles, y: jax.Array, anchor: jax.Array) -> jax.Array:
+    """(ne,) J: each entry's energy at unit activation, Fmax w l₀ Φ(l/l₀), its insertion node
+    at ``y`` (ne, 3). Each depends on its own row of ``y`` only, so one reverse pass gives
+    every entry's gradient."""
+    s = fibre_lengths(muscles, y, anchor) / muscles.rest_length
+    e = muscles.fmax[muscles.muscle] * muscles.weight * muscles.rest_length
+    return e * force_length_integral(s)
 
 
 def muscle_energies(muscles: FacialMuscles, x: jax.Array, anchor: jax.Array) -> jax.Array:
     """(nmuscle,) J: each muscle's energy at unit activation, Σₑ Fmax w l₀ Φ(l/l₀) over its
-    entries (the muscles' term of the potential is linear in the activations)."""
-    s = fibre_lengths(muscles, x, anchor) / muscles.rest_length
-    e = muscles.fmax[muscles.muscle] * muscles.weight * muscles.rest_length
-    return jax.ops.segment_sum(e * force_length_integral(s), muscles.muscle, muscles.nmuscle)
+    entries (the muscles' term of the potential is linear in the activations); ``x``
+    (nfree, 3) the free nodes."""
+    return jax.ops.segment_sum(entry_energies(muscles, x[muscles.node], anchor),
+                               muscles.muscle, muscles.nmuscle)
 
 
 def muscle_energy(muscles: FacialMuscles, x: jax.Array, anchor: jax.Array,

@@ -85,3 +85,30 @@ def block_matvec(cols: jax.Array, blocks: jax.Array, v: jax.Array) -> jax.Array:
     """(nfree, 3): the block-sparse matrix (``cols`` (nfree, K), ``blocks`` (nfree, 3, 3K) of
     :func:`assemble`) times ``v`` (nfree, 3)."""
     return jnp.einsum("nim,nm->ni", blocks, v[cols].reshape(v.shape[0], -1))
+
+
+def projected_product(cols: jax.Array, blocks: jax.Array, basis: jax.Array,
+                      chunk: int = 32) -> jax.Array:
+    """(r, r): Bᵀ A B for the block-sparse matrix A (``cols`` (nfree, K), ``blocks``
+    (nfree, 3, 3K) of :func:`assemble`) and a dense ``basis`` B (nfree, 3, r).
+
+    Rows are taken ``chunk`` nodes at a time (a ``lax.scan``), so the neighbours' rows of B
+    that each row gathers, K × 3 × r numbers per node, never exist for the whole lattice at
+    once: on level 0 (r = 96) that full gather is 100 MB and XLA:CPU spent ~50 ms on it alone,
+    against ~20 ms for the whole chunked product."""
+    n, width = cols.shape
+    r = basis.shape[-1]
+    pad = (-n) % chunk
+
+    def split(a):
+        return jnp.pad(a, ((0, pad),) + ((0, 0),) * (a.ndim - 1)).reshape(-1, chunk, *a.shape[1:])
+
+    def rows(h, part):
+        c, b, own = part
+        ab = jnp.einsum("nim,nmr->nir", b, basis[c].reshape(chunk, 3 * width, r))
+        return h + own.reshape(-1, r).T @ ab.reshape(-1, r), None
+
+    h, _ = jax.lax.scan(rows, jnp.zeros((r, r), basis.dtype),
+                        (split(cols), split(blocks), split(basis)))
+    return h
+

@@ -2,7 +2,7 @@
 Hessian.
 
 Generating training samples needs an equilibrium that is cheap per sample. A dense Newton step
-costs one reduced Hessian (:func:`facejax.reduced.reduced_hessian`, ~80 ms on level 0, 2 cores)
+costs one reduced Hessian (:func:`facejax.reduced.reduced_hessian`, ~50 ms on level 0, 2 cores)
 and an energy gradient ~4 ms, and a solve from neutral needs several. BFGS whose initial
 inverse Hessian is the neutral face's reduced stiffness inverse
 (``ReducedBasis.stiffness_inv``), with a step back-tracked on the energy, costs one gradient
