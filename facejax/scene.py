@@ -71,6 +71,7 @@ class FaceRenderer:
         self.camera = camera if camera is not None else framing_camera(face, width, height)
         self.renderer = Renderer(self.camera, light=light, background=background,
                                  supersample=supersample)
+        self._eyes: tuple[tuple[float, float], list] | None = None  # the last gaze's eyeballs
 
     def render(self, skin: np.ndarray, gaze=(0.0, 0.0), head_pose=None, colors=None,
                eyes: bool = True) -> np.ndarray:
@@ -88,7 +89,7 @@ class FaceRenderer:
             skin_mesh = Mesh(skin, face.faces, colors=colors, specular=0.0)
         meshes = [skin_mesh] + ([self.mouth] if self.mouth is not None else [])
         if eyes:
-            meshes += eye_meshes(face, float(gaze[0]), float(gaze[1]))
+            meshes += self._eye_meshes((float(gaze[0]), float(gaze[1])))
         if head_pose is None:
             return self.renderer.render(meshes)
         from facejax.vision.camera import posed_camera
@@ -99,6 +100,12 @@ class FaceRenderer:
             return self.renderer.render(meshes)
         finally:
             self.renderer.camera = cam
+
+    def _eye_meshes(self, gaze: tuple[float, float]) -> list:
+        # Building the two spheres costs ~4 ms, an eighth of a frame; gaze rarely changes.
+        if self._eyes is None or self._eyes[0] != gaze:
+            self._eyes = (gaze, eye_meshes(self.face, *gaze))
+        return self._eyes[1]
 
     def project(self, points: np.ndarray, head_pose=None) -> np.ndarray:
         """(n, 2) pixel coordinates of face-frame points (n, 3), after the head pose."""
