@@ -20,9 +20,10 @@ Rayleigh damping restricted once at the neutral face (``C_r = ΦᵀCΦ``, the re
 Barbič & James; the full step freezes C at the start of each step instead). The r ≈ 60–100
 unknowns are solved by Newton iterations with a matrix interpolated in the controls from
 reduced Hessians precomputed at each control's equilibria (:func:`control_stiffness`), each
-update back-tracked on E, so a step costs two or three full-lattice energy gradients (~10 ms
-each on level 1) and no sparse solve: ~24 ms per 1/30 s step of a smile on level 1 with one
-iteration (measured on this 2-core CPU). A step's solution is differentiated by the implicit
+update back-tracked on E, so a step with one update costs one full-lattice energy gradient
+and one energy value per trial point (~12 and ~9 ms on level 1) and no sparse solve: 24–31 ms
+per 1/30 s step of a smile on level 1 (measured on this 2-core CPU, whose speed varies by
+~30 % from day to day). A step's solution is differentiated by the implicit
 function theorem (one small CG solve per tangent, preconditioned by the Newton matrix).
 
 What the subspace cannot do: deformations outside the span of the snapshots (an arbitrary

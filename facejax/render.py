@@ -16,7 +16,9 @@ This is the observation side of the simulator (not traced by jax). Camera conven
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -26,6 +28,7 @@ from facejax.vision.camera import Camera
 
 F32 = np.float32
 _DEFAULT_ALBEDO = (0.78, 0.78, 0.78)
+_MIN_PIECE = 8192  # fragments: smaller pieces are shaded on the calling thread
 
 
 # --------------------------------------------------------------------------------------------
@@ -470,6 +473,7 @@ class Renderer:
         (anti-aliasing; costs about its square in time).
       texture_filter: ``"bilinear"`` or ``"nearest"``.
       near: faces with a vertex nearer than this to the camera plane are skipped, m.
+      threads: threads that shade the fragments (default: the CPU count, at most 4).
     """
 
     def __init__(
@@ -481,6 +485,7 @@ class Renderer:
         supersample: int = 1,
         texture_filter: str = "bilinear",
         near: float = 0.01,
+        threads: int | None = None,
     ):
         if not isinstance(camera, Camera):
             raise FacejaxError(f"Renderer needs a Camera, got {type(camera).__name__}")
@@ -499,6 +504,13 @@ class Renderer:
         self.texture_filter = texture_filter
         self.near = float(near)
         self.background = self._background(background)
+        self.threads = max(1, int(threads if threads is not None else min(4, os.cpu_count() or 1)))
+        self._executor = None
+
+    def _pool(self) -> ThreadPoolExecutor:
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(self.threads, thread_name_prefix="facejax-shade")
+        return self._executor
 
     def _background(self, bg) -> np.ndarray:
         """(H, W, 3) uint8 background image from an RGB triple or an image."""
@@ -528,23 +540,27 @@ class Renderer:
         if s > 1:
             bg = np.repeat(np.repeat(bg, s, 0), s, 1)
         img = bg.reshape(-1, 3).copy()
-        if len(frag.pix):
-            fx, fy, cx, cy, R, _ = _camera_arrays(self.camera, s)
-            px, py = (frag.pix % w).astype(F32), (frag.pix // w).astype(F32)
+        fx, fy, cx, cy, R, _ = _camera_arrays(self.camera, s)
+
+        def shade(k, sel):
+            px, py = (frag.pix[sel] % w).astype(F32), (frag.pix[sel] // w).astype(F32)
             view = _normalize(np.stack([(cx - px) / fx, (cy - py) / fy, -np.ones_like(px)], 1))
-            for k, mesh in enumerate(meshes):
-                sel = np.flatnonzero(frag.mesh == k) if len(meshes) > 1 else slice(None)
-                col = _shade(
-                    mesh,
-                    frag.face[sel],
-                    frag.bary[sel],
-                    frag.front[sel],
-                    view[sel],
-                    R,
-                    self.light,
-                    self.texture_filter,
-                )
-                img[frag.pix[sel]] = np.clip(col * 255 + F32(0.5), 0, 255).astype(np.uint8)
+            col = _shade(meshes[k], frag.face[sel], frag.bary[sel], frag.front[sel], view, R,
+                         self.light, self.texture_filter)
+            img[frag.pix[sel]] = np.clip(col * 255 + F32(0.5), 0, 255).astype(np.uint8)
+
+        # Fragments are shaded in pieces on a thread each (numpy and OpenCV release the GIL
+        # in their loops; the pieces write disjoint pixels): the same image, sooner.
+        jobs = []
+        for k in range(len(meshes)):
+            sel = np.flatnonzero(frag.mesh == k)
+            parts = max(1, min(self.threads, len(sel) // _MIN_PIECE))
+            jobs += [(k, part) for part in np.array_split(sel, parts) if len(part)]
+        if len(jobs) > 1 and self.threads > 1:
+            list(self._pool().map(lambda job: shade(*job), jobs))
+        else:
+            for job in jobs:
+                shade(*job)
         img = img.reshape(h, w, 3)
         if s > 1:  # an integer-factor INTER_AREA resize is the exact box filter
             img = cv2.resize(img, (w // s, h // s), interpolation=cv2.INTER_AREA)
