@@ -169,21 +169,17 @@ _DENSE_STEPS = 40
 def _newton_minimise(args, q0, matrices, opts):
     """q: Newton iterations with a fixed matrix (``matrices = (newton, its preconditioner)``)
     on :func:`step_energy` from ``q0``, each update halved until E does not rise (one
-    value-and-gradient per trial point, the last update's only a value)."""
+    value-and-gradient per trial point; with one update, only a value)."""
     dt, iterations, tol = opts[:3]
     newton, precond = matrices
     value_and_grad = jax.value_and_grad(step_energy)
 
-    def at_trial(z, k):
-        """(E, ∇E) at update k's trial point ``z``. The last update's trial points need only
-        E: its gradient would go unused (with one iteration, the default, that is one of a
-        step's two gradients)."""
-        def value(z):
-            return step_energy(z, args, dt), jnp.zeros_like(z)
-
+    def at_trial(z):
+        """(E, ∇E) at a trial point ``z``. With a single update (the default) the gradient
+        there would go unused: E alone, one of the step's two gradients saved."""
         if iterations == 1:
-            return value(z)
-        return jax.lax.cond(k + 1 < iterations, lambda z: value_and_grad(z, args, dt), value, z)
+            return step_energy(z, args, dt), jnp.zeros_like(z)
+        return value_and_grad(z, args, dt)
 
     floor = 16 * jnp.finfo(q0.dtype).eps * jnp.max(jnp.abs(args[2]))
     tol = jnp.maximum(tol, floor)
@@ -200,13 +196,13 @@ def _newton_minimise(args, q0, matrices, opts):
 
         def halve(t):
             d = 0.5 * t[0]
-            return (d, *at_trial(q - d, k), t[3] + 1)
+            return (d, *at_trial(q - d), t[3] + 1)
 
         d = _dense_solve(newton, precond, g)
         # Where the interpolated matrix is not positive definite along g, the neutral inverse
         # still gives a descent direction.
         d = jnp.where(d @ g > 0, d, precond @ g)
-        d, en, gn, _ = jax.lax.while_loop(rises, halve, (d, *at_trial(q - d, k), 0))
+        d, en, gn, _ = jax.lax.while_loop(rises, halve, (d, *at_trial(q - d), 0))
         # No halving lowered E (or it is not finite there): keep q, and stop.
         ok = en <= e + slack
         d = jnp.where(ok, d, 0.0)

@@ -23,7 +23,7 @@ once, all started from the previous batch's last, with ``vmap`` sharded over the
 (:func:`facejax.parallel.sharded_vmap`: one slice of the batch per GPU, or per CPU device).
 
 Measured on level 0 (2-core CPU): box Gauss–Newton fits a noise-free smile in 2–4 steps per
-frame, 0.3–0.5 s per frame, to activation RMSE 1e-5. Levenberg–Marquardt with 10 steps left onset
+frame, ~0.4 s per frame, to activation RMSE 1e-5. Levenberg–Marquardt with 10 steps left onset
 frames at 0.3–0.5 px, its sigmoid flat for muscles started at 0; L-BFGS-B needed 100
 iterations and up to 2 min on onset frames.
 """
