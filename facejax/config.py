@@ -151,7 +151,7 @@ default)::
     warm_start = true               # start each frame from the previous frame's solution
     batch_frames = 1                # frames solved together with vmap
     window_average = true           # tracked points as the tracker's window averages
-    robust_px = 0.0                 # pseudo-Huber scale of the reprojection error, px (0: off)
+    robust_px = 1.0                 # pseudo-Huber scale of the reprojection error, px (0: off)
     # level = <none>                # Loop level used inside the fit (none: face.level)
     # transducer = <none>           # trained transducer folder (method transducer, hybrid)
 
@@ -810,7 +810,7 @@ class FitConfig(Section):
     warm_start: bool = _f(True, "start each frame from the previous frame's solution")
     batch_frames: int = _f(1, "frames solved together with vmap", Interval(1, 1 << 16))
     window_average: bool = _f(True, "tracked points as the tracker's window averages")
-    robust_px: float = _f(0.0, "pseudo-Huber scale of the reprojection error, px (0: off)",
+    robust_px: float = _f(1.0, "pseudo-Huber scale of the reprojection error, px (0: off)",
                           NONNEGATIVE)
     level: int | None = _f(None, "Loop level used inside the fit (none: face.level)",
                            Interval(MIN_LEVEL, MAX_LEVEL))

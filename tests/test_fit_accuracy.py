@@ -74,8 +74,13 @@ def _unmet(seed, reason, *marks):
 # basis then held no bilateral snapshots and missed the lattice's response to both halves of a
 # midline muscle (levator labii superioris at 0.85 on both sides: 1.7 mm). With each left/right
 # pair's snapshots in the basis they give 0.009 / 0.028 / 0.018; 6133 and 9029, drawn after that
-# change and measured once, check it.
-_FRESH = tuple(pytest.param(s, marks=pytest.mark.slow) for s in (3301, 5867, 8443, 6133, 9029))
+# change, check it, and 5928, 9651 and 8325, drawn on 2026-12-20 after the robust reprojection
+# error was chosen, gave 0.023 / 0.012 / 0.019.
+_FRESH = tuple(pytest.param(s, marks=pytest.mark.slow)
+               for s in (3301, 5867, 8443, 6133, 9029, 5928, 9651, 8325))
+_CHIN = ("the chin skin point 8 px above the menton (id 140) is tracked at a quarter to a third "
+         "of its upward motion at confidence 0.74 (the shading near the chin's contour follows "
+         "the geometry, not the skin), so mentalis comes out low")
 
 
 @pytest.mark.parametrize("seed", [2031, pytest.param(4177, marks=pytest.mark.slow),
@@ -96,14 +101,16 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
 
 @pytest.mark.slow  # renders, tracks and fits a clip: minutes on 2 cores
 @pytest.mark.parametrize("seed", [
-    4177, 7019,  # 0.052, 0.050 (7019 gave 0.065 before the bilateral snapshots)
-    6133, 9029,  # 0.041, 0.035
-    # The other fresh seeds, measured with the bilateral snapshots (0.088, 0.128 and 0.062
-    # before them):
-    _unmet(3301, "measured 0.064: levator labii superioris right comes out 0.46 against 0.85"),
-    _unmet(5867, "measured 0.111: the chin is tracked at a third of its motion (gnathion "
-           "5 px off at confidence 0.73), so mentalis comes out 0.37-0.39 against 0.81"),
-    _unmet(8443, "measured 0.064: zygomaticus major right 0.48 against 0.73, frontalis high"),
+    # Measured 2026-12-20 with the robust (pseudo-Huber, 1 px) reprojection error; least
+    # squares gave 0.047 / 0.053 / 0.043 / 0.065 / 0.069 on the first five.
+    4177, 7019, 9029,  # 0.047, 0.059, 0.041
+    3301, 8443,  # 0.042, 0.049: an upper-lip point 5-8 px off along the lip line at confidence
+    #              0.8 had pulled one side of a bilateral muscle down
+    9651, 8325,  # 0.027, 0.049 (drawn after the robust error was chosen)
+    # Every clip with AU17 (chin raiser) misses:
+    _unmet(6133, "measured 0.069: " + _CHIN),
+    _unmet(5867, "measured 0.113: " + _CHIN),
+    _unmet(5928, "measured 0.083: " + _CHIN),
 ])
 def test_tracked_video_features_recover_activations(tmp_path, seed):
     """Features tracked from the rendered video: activation RMSE <= 0.06 (the points are

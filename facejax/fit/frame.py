@@ -2,13 +2,15 @@
 
 For frame k the fit minimises
 
-    C(u, p) = Σ_i c_i ‖uv_i(u, p) − f_i‖² / Σ_i c_i                   (px², confidence-weighted)
+    C(u, p) = Σ_i c_i ρ(‖uv_i(u, p) − f_i‖²) / Σ_i c_i                (px², confidence-weighted)
             + λ_2 Σ u² + λ_s Σ |u|_ε + λ_sym Σ_pairs (u_l − u_r)² + λ_t Σ (u − u_{k−1})²
 
 over the fitted controls ``u`` within their bounds (activations in [0, 1], ``jaw_open`` in its
 range) and, with ``pose = "joint"``, the head pose ``p`` — through the reduced equilibrium with
 implicit differentiation (:mod:`facejax.fit.observe`). ``|u|_ε = u² / √(u² + ε²)`` is a smooth
-L1. Every term is a sum of squares, so least-squares solvers see the residual vector.
+L1; ρ(e²) = 2 δ² (√(1 + e²/δ²) − 1) is the pseudo-Huber cost of scale δ = ``robust_px``
+(e² itself when 0), so a point the tracker lost pulls linearly, not quadratically. Every term
+is a sum of squares, so least-squares solvers see the residual vector.
 
 Solvers (``FitSettings.solver``): ``box_gauss_newton`` (the default: Gauss–Newton steps on
 the exact, explicit Jacobian, solved within the bounds by jaxopt's box-constrained QP);
@@ -90,10 +92,11 @@ class FitSettings:
     warm_start: bool = True  # each frame starts from the previous answer (else from neutral)
     batch_frames: int = 1
     window_average: bool = True  # tracked points as the tracker's window averages (stencil)
-    # Pseudo-Huber scale of the reprojection error, px (0: least squares). Off by default: on
-    # the synthetic clips it changed the tracked RMSE by ±0.002 and slows Gauss–Newton from far
-    # starts (a cold start 0.08 rad from the jaw's answer needed more than 4 steps).
-    robust_px: float = 0.0
+    # Pseudo-Huber scale of the reprojection error, px (0: least squares). A tracked point off
+    # by several px at high confidence (an upper-lip point slid along the lip line, a shading
+    # change under a one-sided light) otherwise drags bilateral muscles apart: on the tracked
+    # clips 3301 / 8443 it took the activation RMSE from 0.065 / 0.069 to 0.042 / 0.049.
+    robust_px: float = 1.0
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
@@ -133,7 +136,7 @@ def residual_vector(obs: Observer, s: FitSettings, u, pose, d: FrameData) -> jax
 
 
 def data_residual(obs: Observer, u, pose, q, target, weight,
-                  robust_px: float = 0.0) -> jax.Array:
+                  robust_px: float = 0.0, linear: bool = False) -> jax.Array:
     """(2n,) px: the confidence-weighted reprojection error of the face at reduced
     coordinates ``q``, scaled so that its squared norm is the weighted mean px².
 
@@ -141,10 +144,18 @@ def data_residual(obs: Observer, u, pose, q, target, weight,
     ``2 δ² (√(1 + (|e|/δ)²) − 1)`` (quadratic below δ, linear above), written as a residual
     (the square-rooted robust cost of Triggs et al. 2000, §4.3) so every least-squares solver
     sees it: a point the tracker lost by several px pulls no harder than a few px of error.
+    ``linear``: instead e scaled by the square root of the cost's slope at e, held constant
+    (iteratively reweighted least squares): the same gradient, and the Gauss–Newton matrix
+    Σ ρ' JᵀJ, whose steps from a far start are the weighted least-squares ones (the exact
+    Jacobian of the shrunk residual halves its radial part, and back-tracking then crawls).
     """
     err = project_points(obs, pose, points_3d(obs, u, q)) - target
     if robust_px > 0:
-        err = pseudo_huber_error(err, robust_px)
+        if linear:
+            slope = jax.lax.rsqrt(1.0 + jnp.sum(err * err, axis=-1) / robust_px**2)
+            err = err * jax.lax.stop_gradient(jnp.sqrt(slope))[:, None]
+        else:
+            err = pseudo_huber_error(err, robust_px)
     w = weight / jnp.maximum(jnp.sum(weight), 1e-12)
     return (err * jnp.sqrt(w)[:, None]).ravel()
 
@@ -163,10 +174,12 @@ def activation_prior(s: FitSettings, u) -> list[jax.Array]:
             jnp.sqrt(s.sparsity_weight) * u / (u * u + SPARSITY_EPS**2) ** 0.25]
 
 
-def residual_at(obs: Observer, s: FitSettings, u, pose, q, d: FrameData) -> jax.Array:
-    """:func:`residual_vector` with the face at reduced coordinates ``q`` (no solve)."""
+def residual_at(obs: Observer, s: FitSettings, u, pose, q, d: FrameData,
+                linear: bool = False) -> jax.Array:
+    """:func:`residual_vector` with the face at reduced coordinates ``q`` (no solve);
+    ``linear``: the robust error in its reweighted form (see :func:`data_residual`)."""
     pairs = symmetric_pairs()
-    parts = [data_residual(obs, u, pose, q, d.target, d.weight, s.robust_px),
+    parts = [data_residual(obs, u, pose, q, d.target, d.weight, s.robust_px, linear),
              *activation_prior(s, u)]
     if s.symmetry_weight > 0:
         parts.append(jnp.sqrt(s.symmetry_weight) * (u[pairs[:, 0]] - u[pairs[:, 1]]))
@@ -278,7 +291,7 @@ class _GaussNewton(eqx.Module):
     steps: jax.Array
     small: jax.Array  # () bool: stopped on a negligible decrease
     cost: jax.Array
-    residual: jax.Array  # (m,) at (u, p)
+    residual: jax.Array  # (m,) at (u, p), the robust error reweighted (data_residual linear)
     jac: jax.Array  # (m, NFIT + 6) at (u, p)
     hinv: jax.Array  # (r, r) at (u, q)
     dq_du: jax.Array  # (r, NFIT) at (u, q)
@@ -304,17 +317,20 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
     lo_t, hi_t = jnp.concatenate([lo, -big]), jnp.concatenate([hi, big])
     qp = jaxopt.BoxCDQP(maxiter=300, tol=1e-9)
 
-    def res(th, q):
-        return residual_at(obs, s, th[:n], _pose_of(s, th[n:], d), q, d)
+    def res(th, q, linear=False):
+        return residual_at(obs, s, th[:n], _pose_of(s, th[n:], d), q, d, linear)
+
+    def lres(th, q):  # the residual whose Jacobian makes the steps (the same gradient)
+        return res(th, q, True)
 
     def solve(th, q, hinv):
         local = eqx.tree_at(lambda o: o.basis.stiffness_inv, obs, hinv)
         return equilibrium_q(local, th[:n], q)
 
     def jacobian(th, q, hinv, dq_du):
-        jac = jax.jacfwd(res)(th, q)
-        jac = jac.at[:, :n].add(jax.jacfwd(res, argnums=1)(th, q) @ dq_du.astype(jac.dtype))
-        return res(th, q), jac, hinv, dq_du
+        jac = jax.jacfwd(lres)(th, q)
+        jac = jac.at[:, :n].add(jax.jacfwd(lres, argnums=1)(th, q) @ dq_du.astype(jac.dtype))
+        return lres(th, q), jac, hinv, dq_du
 
     def linearize(th, q):
         return jacobian(th, q, *linearization(obs, th[:n], q))
@@ -325,7 +341,7 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
 
     def body(c):
         th, q, hinv, dq_du, r, jac, k, _, _ = c
-        f = jnp.sum(r**2)
+        f = jnp.sum(res(th, q) ** 2) if s.robust_px > 0 else jnp.sum(r**2)
         g = jac.T @ r
         h = jac.T @ jac
         h = h + 1e-9 * jnp.trace(h) / h.shape[0] * jnp.eye(h.shape[0], dtype=h.dtype)
@@ -363,7 +379,7 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
 
             def keep(a):
                 # The last linearization stands in for the next frame's start and the KKT flag.
-                return jnp.where(ok, res(a[0], a[1]), a[2]), *a[3:]
+                return jnp.where(ok, lres(a[0], a[1]), a[2]), *a[3:]
 
             rn, jn, hn, dn = jax.lax.cond(ok & ~small, lambda a: linearize(a[0], a[1]), keep,
                                           (th_new, q_new, r, jac, hinv, dq_du))
@@ -384,7 +400,8 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
     no = jnp.zeros((), bool)
     th, q, hinv, dq_du, r, jac, k, _, small = jax.lax.while_loop(
         cond, body, (th0, q0, hinv0, dq0, r0, jac0, jnp.zeros((), jnp.int32), no, no))
-    return _GaussNewton(u=th[:n], p=th[n:], q=q, steps=k, small=small, cost=jnp.sum(r**2),
+    return _GaussNewton(u=th[:n], p=th[n:], q=q, steps=k, small=small,
+                        cost=jnp.sum(res(th, q) ** 2),
                         residual=r, jac=jac, hinv=hinv, dq_du=dq_du)
 
 
