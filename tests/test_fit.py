@@ -390,6 +390,33 @@ def test_frame_cost_pose_gradient_matches_finite_differences_on_the_patch(patch_
         assert float(g[i]) == pytest.approx(float(fd), rel=1e-6), i
 
 
+def test_reweighted_robust_residual_has_the_robust_costs_gradient(patch_model):
+    """Box Gauss–Newton steps on the reweighted (IRLS) form of the pseudo-Huber error: its
+    Jacobian times itself is the gradient of the robust cost, which the line search
+    minimises, so the steps descend the cost that is reported."""
+    from facejax.fit.frame import FitSettings, FrameData, residual_at
+    from facejax.fit.observe import NFIT, Observer
+    from facejax.vision.camera import frontal_camera
+
+    rb, _ = _patch_basis(patch_model)
+    obs = Observer(patch_model, rb, frontal_camera(256, 256), jnp.arange(patch_model.nvert),
+                   R.ReducedSolver(newton_steps=200, tol=1e-13, cg_steps=40, cg_rtol=1e-12))
+    rng = np.random.default_rng(5)
+    target = jnp.asarray(rng.uniform(100, 150, (patch_model.nvert, 2)))
+    d = FrameData(target, jnp.asarray(rng.uniform(0.2, 1.0, patch_model.nvert)),
+                  jnp.zeros(NFIT), jnp.zeros(6), jnp.zeros(rb.rank))
+    s = FitSettings(robust_px=2.0)
+    u, q = jnp.full(NFIT, 0.1), jnp.zeros(rb.rank)
+    pose = jnp.asarray([0.05, -0.1, 0.02, 0.003, -0.002, 0.01])
+    robust = residual_at(obs, s, u, pose, q, d)
+    lin = residual_at(obs, s, u, pose, q, d, linear=True)
+    assert float(jnp.max(jnp.abs(robust - lin))) > 1e-3  # the points are far: ρ is not e²
+    grad = jax.grad(lambda p: 0.5 * jnp.sum(residual_at(obs, s, u, p, q, d) ** 2))(pose)
+    jac = jax.jacfwd(lambda p: residual_at(obs, s, u, p, q, d, linear=True))(pose)
+    np.testing.assert_allclose(np.asarray(jac.T @ lin), np.asarray(grad), rtol=1e-9,
+                               atol=1e-12 * float(jnp.max(jnp.abs(grad))))
+
+
 def test_cold_start_fits_each_frame_as_if_alone():
     """``warm_start = false``: with no temporal prior, each frame of a clip is fitted exactly
     as it would be on its own (from neutral, the given pose), not from its predecessor."""
