@@ -21,7 +21,11 @@ def test_every_notebook_is_tested():
     assert not list((ROOT / "notebooks").glob("*.ipynb")), "commit the .py, not the .ipynb"
 
 
-@pytest.mark.parametrize("name", sorted(NOTEBOOKS))
+# The inverse notebook (synthesis, tracking, fits, a noise sweep, a transducer) takes 3.5-5.5 min
+# on 2 cores even small; each of its steps has its own default tests (test_synth, test_track,
+# test_fit, test_transducer), so it runs with -m slow to keep the default set under 20 minutes.
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "inverse.py"
+                                  else n for n in sorted(NOTEBOOKS)])
 def test_notebook_runs_and_writes_its_figures(tmp_path, name):
     env = dict(os.environ, FACEJAX_NOTEBOOK_SMALL="1", FACEJAX_NOTEBOOK_OUT=str(tmp_path),
                MPLBACKEND="Agg")
