@@ -336,12 +336,11 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
         return jacobian(th, q, *linearization(obs, th[:n], q))
 
     def cond(c):
-        k, stalled, small = c[6], c[7], c[8]
+        k, stalled, small = c[7], c[8], c[9]
         return (k < s.max_steps) & ~stalled & ~small
 
     def body(c):
-        th, q, hinv, dq_du, r, jac, k, _, _ = c
-        f = jnp.sum(res(th, q) ** 2) if s.robust_px > 0 else jnp.sum(r**2)
+        th, q, hinv, dq_du, r, jac, f, k, _, _ = c
         g = jac.T @ r
         h = jac.T @ jac
         h = h + 1e-9 * jnp.trace(h) / h.shape[0] * jnp.eye(h.shape[0], dtype=h.dtype)
@@ -383,10 +382,11 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
 
             rn, jn, hn, dn = jax.lax.cond(ok & ~small, lambda a: linearize(a[0], a[1]), keep,
                                           (th_new, q_new, r, jac, hinv, dq_du))
-            return th_new, q_new, hn, dn, rn, jn, k + 1, ~ok, small
+            return th_new, q_new, hn, dn, rn, jn, jnp.where(ok, fn, f), k + 1, ~ok, small
 
-        return jax.lax.cond(done, lambda _: (th, q, hinv, dq_du, r, jac, k, jnp.zeros((), bool),
-                                              jnp.ones((), bool)), take_step, None)
+        return jax.lax.cond(done, lambda _: (th, q, hinv, dq_du, r, jac, f, k,
+                                              jnp.zeros((), bool), jnp.ones((), bool)),
+                            take_step, None)
 
     th0 = jnp.concatenate([u0, p0])
     if d.warm is None:
@@ -398,10 +398,11 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
             d.warm, lambda a: jacobian(th0, q0, *a), lambda a: linearize(th0, q0),
             (d.hinv0, d.dq_du0))
     no = jnp.zeros((), bool)
-    th, q, hinv, dq_du, r, jac, k, _, small = jax.lax.while_loop(
-        cond, body, (th0, q0, hinv0, dq0, r0, jac0, jnp.zeros((), jnp.int32), no, no))
-    return _GaussNewton(u=th[:n], p=th[n:], q=q, steps=k, small=small,
-                        cost=jnp.sum(res(th, q) ** 2),
+    # The cost (robust: not the reweighted residual's square) is carried from the line search.
+    f0 = jnp.sum(res(th0, q0) ** 2)
+    th, q, hinv, dq_du, r, jac, f, k, _, small = jax.lax.while_loop(
+        cond, body, (th0, q0, hinv0, dq0, r0, jac0, f0, jnp.zeros((), jnp.int32), no, no))
+    return _GaussNewton(u=th[:n], p=th[n:], q=q, steps=k, small=small, cost=f,
                         residual=r, jac=jac, hinv=hinv, dq_du=dq_du)
 
 
