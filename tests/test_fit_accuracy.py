@@ -75,12 +75,17 @@ def _unmet(seed, reason, *marks):
 # midline muscle (levator labii superioris at 0.85 on both sides: 1.7 mm). With each left/right
 # pair's snapshots in the basis they give 0.009 / 0.028 / 0.018; 6133 and 9029, drawn after that
 # change, check it, and 5928, 9651 and 8325, drawn on 2026-12-20 after the robust reprojection
-# error was chosen, gave 0.023 / 0.012 / 0.019.
+# error was chosen, gave 0.023 / 0.012 / 0.019. With the muscles' own skin points and the
+# border clearance in the image plane (2026-12-20, night), all eleven: 2031 0.010,
+# 4177 0.006, 7019 0.018, 3301 0.007, 5867 0.024, 8443 0.014, 6133 0.026, 9029 0.006,
+# 5928 0.023, 9651 0.011, 8325 0.015.
 _FRESH = tuple(pytest.param(s, marks=pytest.mark.slow)
                for s in (3301, 5867, 8443, 6133, 9029, 5928, 9651, 8325))
-_CHIN = ("the chin skin point 8 px above the menton (id 140) is tracked at a quarter to a third "
-         "of its upward motion at confidence 0.74 (the shading near the chin's contour follows "
-         "the geometry, not the skin), so mentalis comes out low")
+_CHIN_JAW = ("with the jaw open (AU26), the two mentalis skin points (ids 83, 82) are tracked "
+             "3.2 and 0.9 px further down than the skin moves, and the reduced model itself "
+             "prefers less mentalis with the jaw open (noise-free 0.026, mentalis 0.35-0.40 "
+             "against 0.51; the fit's residual is 0.042 px against 0.060 at the truth), so "
+             "mentalis comes out at 0.04-0.21")
 
 
 @pytest.mark.parametrize("seed", [2031, pytest.param(4177, marks=pytest.mark.slow),
@@ -101,16 +106,17 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
 
 @pytest.mark.slow  # renders, tracks and fits a clip: minutes on 2 cores
 @pytest.mark.parametrize("seed", [
-    # Measured 2026-12-20 with the robust (pseudo-Huber, 1 px) reprojection error; least
-    # squares gave 0.047 / 0.053 / 0.043 / 0.065 / 0.069 on the first five.
-    4177, 7019, 9029,  # 0.047, 0.059, 0.041
-    3301, 8443,  # 0.042, 0.049: an upper-lip point 5-8 px off along the lip line at confidence
-    #              0.8 had pulled one side of a bilateral muscle down
-    9651, 8325,  # 0.027, 0.049 (drawn after the robust error was chosen)
-    # Every clip with AU17 (chin raiser) misses:
-    _unmet(6133, "measured 0.069: " + _CHIN),
-    _unmet(5867, "measured 0.113: " + _CHIN),
-    _unmet(5928, "measured 0.083: " + _CHIN),
+    # Measured 2026-12-20 (night) with the robust (pseudo-Huber, 1 px) reprojection error and
+    # the skin points of today (the muscles' own, then 80 spread, clear of the outline in the
+    # image). Least squares with the 80 spread points alone gave 0.047 / 0.053 / 0.043 / 0.065 /
+    # 0.069 on the first five, and every clip with AU17 (chin raiser) missed: one chin point on
+    # the midline, 9 px above the outline, could not tell mentalis left from right and was
+    # tracked at a quarter of its motion (5867 0.113, 5928 0.083).
+    4177, 7019, 9029,  # 0.036, 0.038, 0.042
+    3301, 8443,  # 0.040, 0.051
+    9651, 8325,  # 0.028, 0.051 (drawn after the robust error was chosen)
+    5867, 5928,  # 0.055, 0.041 (AU17)
+    _unmet(6133, "measured 0.074: " + _CHIN_JAW),
 ])
 def test_tracked_video_features_recover_activations(tmp_path, seed):
     """Features tracked from the rendered video: activation RMSE <= 0.06 (the points are

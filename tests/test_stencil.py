@@ -47,8 +47,12 @@ def test_weights_offset_and_a_zero_window(face_pixels):
 
 def test_windows_do_not_reach_across_the_mouth_slit(face_pixels):
     """At 192 px the mouth is 31 px wide, so the path round a mouth corner is within a window's
-    reach (6σ): only the detour test keeps the other lip out of the default points' windows
-    (without it up to 6 % of a lip point's weight comes from the other lip, measured)."""
+    reach (6σ): only the detour test keeps the other lip out of the windows of the points on
+    the lips (without it up to 6 % of a lip point's weight comes from the other lip, measured).
+    Skin beside a mouth corner, above or below the lips, reaches round the commissure where the
+    lips join, and so does the tracker's template there."""
+    from matplotlib.path import Path
+
     from facejax.vision.track import default_landmark_vertices
 
     face, _ = face_pixels
@@ -62,7 +66,10 @@ def test_windows_do_not_reach_across_the_mouth_slit(face_pixels):
     front = V[:, 2] > V[lm["ibug62"], 2] - 0.01
     mouth = (np.abs(V[:, 0]) < half) & (np.abs(y - slit) < 0.02) & front  # the lips
     index, weight, _ = window_stencil(V, face.faces, pts, px, SIGMA_PX)
-    lips = [k for k, v in enumerate(pts) if mouth[v]]
+    outline = Path(V[np.asarray(face.ibug68)[48:60], :2])  # the lips' outer contour
+    on_lips = outline.contains_points(V[pts, :2], radius=-0.002) | outline.contains_points(
+        V[pts, :2], radius=0.002)  # either orientation of the contour: its points included
+    lips = [k for k, v in enumerate(pts) if mouth[v] and on_lips[k]]
     assert len(lips) > 10
     averaged = 0
     for k in lips:

@@ -20,6 +20,7 @@ import pytest
 from facejax.errors import FacejaxError
 from facejax.eyes import eye_meshes
 from facejax.mesh import generic_face
+from facejax.mesh.landmarks import boundary_loops
 from facejax.render import Mesh, Renderer
 from facejax.vision import headpose as hp
 from facejax.vision import track as T
@@ -171,7 +172,8 @@ def test_detector_finds_the_rendered_face(yaw_clip):
 
 def test_skin_points_are_deterministic_spread_and_level_independent(face):
     lv = T.default_landmark_vertices(face)
-    assert len(lv) == 68 + T.DEFAULT_SKIN_POINTS
+    assert len(lv) > 68 + T.DEFAULT_SKIN_POINTS  # the spread points and the muscles' own
+    assert len(T.skin_points(face, muscles=False)) == T.DEFAULT_SKIN_POINTS
     np.testing.assert_array_equal(lv[:68], face.ibug68)
     skin = lv[68:]
     assert len(np.unique(lv)) == len(lv)
@@ -185,6 +187,32 @@ def test_skin_points_are_deterministic_spread_and_level_independent(face):
     assert (y > face.vertices[lm["ibug24"], 1]).sum() >= 8  # forehead
     assert (y < face.vertices[lm["ibug57"], 1]).sum() >= 5  # chin
     assert (p[:, 0] > 0.03).sum() >= 10 and (p[:, 0] < -0.03).sum() >= 10  # both cheeks
+    # No template window reaches over the face's outline in a frontal view (the chin's and the
+    # forehead's receding skin is farther from the border in 3D than in the image).
+    outline = max(boundary_loops(face.faces), key=len)
+    gap = np.linalg.norm(p[:, None, :2] - face.vertices[outline][None, :, :2], axis=2).min(1)
+    assert gap.min() > T.SKIN_BORDER_CLEARANCE
+
+
+def test_each_side_of_every_bilateral_muscle_has_its_own_point(face):
+    """A point within each insertion, and not the same one for the left and right muscle:
+    one midline chin point could not tell mentalis left from right (farthest-point sampling
+    alone gave both the menton landmark as nearest)."""
+    from facejax.muscles.anatomy import place_muscles
+
+    lv = T.default_landmark_vertices(face)
+    p = face.vertices[lv]
+    insertions = {g.name: g for g in place_muscles(face) if g.kind != "sphincter"}
+    for name, left in insertions.items():
+        if not name.endswith("_l"):
+            continue
+        right = insertions[name[:-2] + "_r"]
+        nearest = []
+        for g in (left, right):
+            d = np.linalg.norm(p - g.centre, axis=1)
+            assert d.min() < g.radius, (g.name, d.min())
+            nearest.append(int(np.argmin(d)))
+        assert nearest[0] != nearest[1], name
 
 
 # ----------------------------------------------------------------------------- head pose

@@ -103,8 +103,9 @@ def register(subparsers) -> None:
     f.add_argument("--units", metavar="UNIT", help="length unit of --mesh: m, cm or mm")
     t = p.add_argument_group("tracker")
     t.add_argument("--skin-points", type=integer_arg("--skin-points"), default=80,
-                   metavar="N", help="extra skin points beyond the 68 landmarks when there "
-                                     "is no clip.json (default 80)")
+                   metavar="N", help="skin points spread over the face beyond the 68 "
+                                     "landmarks and the muscles' own points, when there is "
+                                     "no clip.json (default 80; 0: the landmarks alone)")
     t.add_argument("--window", type=positive_integer("--window"), default=21, metavar="PX",
                    help="template window, odd pixels (default 21)")
     t.add_argument("--no-shape-prior", action="store_true",

@@ -84,9 +84,13 @@ def rigid_weights(ids, vertices=None, face=None) -> np.ndarray:
     """(n,) prior weights in {0, 1}: 1 for points that expression barely moves.
 
     iBUG ids in :data:`RIGID_IBUG`; extra skin points (ids >= 68) whose vertex lies on the upper
-    face (above the nose base, below the brows, off the mandible) when ``face`` and ``vertices``
-    are given. Other points get 0 (they are still used when too few rigid ones are confident).
+    face (above the nose base, below the brows, off the mandible) and outside every linear or
+    sheet muscle's insertion (the skin points placed on procerus and nasalis move with AU4 and
+    AU9) when ``face`` and ``vertices`` are given. Other points get 0 (they are still used when
+    too few rigid ones are confident).
     """
+    from facejax.muscles.anatomy import place_muscles
+
     ids = np.asarray(ids, dtype=np.int64)
     w = np.isin(ids, RIGID_IBUG).astype(float)
     if face is not None and vertices is not None:
@@ -98,7 +102,12 @@ def rigid_weights(ids, vertices=None, face=None) -> np.ndarray:
             lo = v[lm["subnasale"], 1]
             hi = min(v[lm["ibug19"], 1], v[lm["ibug24"], 1]) - 0.006
             jaw = face.mandible[vert[skin]] > 0.05
-            w[skin] = ((y > lo) & (y < hi) & ~jaw).astype(float)
+            p = v[vert[skin]]
+            moved = np.zeros(len(p), bool)
+            for g in place_muscles(face):
+                if g.kind != "sphincter":
+                    moved |= np.linalg.norm(p - g.centre, axis=1) < g.radius
+            w[skin] = ((y > lo) & (y < hi) & ~jaw & ~moved).astype(float)
     return w
 
 

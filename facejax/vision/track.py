@@ -1,8 +1,9 @@
 """Feature tracking through a face video (host: numpy + OpenCV; never traced).
 
 Points. Every tracked point has an integer id: 0-67 the iBUG-68 landmarks, >= 68 extra skin
-points (:func:`skin_points`: well-spread vertices over forehead, cheeks, chin and around the
-mouth, picked deterministically from the mesh), each tied to a mesh vertex (``vertices``).
+points (:func:`skin_points`: a vertex at each muscle insertion no landmark covers, then
+well-spread vertices over forehead, cheeks, chin and around the mouth, picked
+deterministically from the mesh), each tied to a mesh vertex (``vertices``).
 
 Initialisation (frame 0), one of:
   (a) :func:`init_from_camera` — known camera and face model (synthetic clips): the landmark
@@ -63,6 +64,7 @@ SKIN_BORDER_CLEARANCE = 0.010
 SKIN_LANDMARK_CLEARANCE = 0.006
 PARTIAL_MASK = 0.9  # template mask coverage below which a point is an edge point
 NEIGHBOUR_RADIUS = 0.06  # m over the mesh: farthest neighbour a lost point is predicted from
+SKIN_MUSCLE_COVER = 0.004  # a muscle centre this close to a landmark or point is covered (m)
 SKIN_MIN_FACING = 0.45  # outward normal's z-component in the face frame (front-facing skin)
 # iBUG points on the far side of an opening from their own surface: the half-window that
 # keeps their own lid/lip when no model mask is available ("up" keeps rows above the point).
@@ -296,17 +298,22 @@ def _boundary_vertices(faces: np.ndarray) -> np.ndarray:
     return np.unique(boundary_edges(faces))
 
 
-def skin_points(face, n: int = DEFAULT_SKIN_POINTS) -> np.ndarray:
-    """(n,) vertex indices of well-spread front-facing skin points, deterministic per mesh.
+def skin_points(face, n: int = DEFAULT_SKIN_POINTS, muscles: bool = True) -> np.ndarray:
+    """(n + m,) vertex indices of front-facing skin points, deterministic per mesh.
 
     Candidates face the camera of a frontal view (normal z > :data:`SKIN_MIN_FACING`) and keep
     clear of eye and mouth openings (the mesh's rims), of the mesh border and of the named
-    landmarks; ``n`` of them are chosen by farthest-point sampling (in 3D) started from the
-    landmark set, so they fill the forehead, cheeks, chin and the skin around the mouth. On
+    landmarks. ``n`` of them are chosen by farthest-point sampling (in 3D) started from the
+    landmark set, so they fill the forehead, cheeks, chin and the skin around the mouth; then
+    (``muscles``) the ``m`` muscles' own (:func:`_muscle_points`: one at each insertion that
+    no landmark or point covers, so that each side of a bilateral muscle has its point;
+    m = 14 on the generic face). On
     the generic face the choice is made among its level-0 vertices, so the same ids serve
     every Loop level.
     """
     from scipy.spatial import cKDTree
+
+    from facejax.mesh.landmarks import boundary_loops
 
     face = _generic_base(face) or face
     v = face.vertices
@@ -323,19 +330,57 @@ def skin_points(face, n: int = DEFAULT_SKIN_POINTS) -> np.ndarray:
         if len(ids):
             d, _ = cKDTree(v[ids]).query(v[cand])
             keep &= d > clearance
+    # The outer border again in the image plane of a frontal view: where the surface recedes
+    # (under the chin, over the forehead) a point 16 mm from the border in 3D is 9 mm from it
+    # in the image, and its template holds the face's silhouette against the background,
+    # which stays where the bone is as the skin slides (the chin under AU17).
+    loops = boundary_loops(face.faces)
+    if loops:
+        d, _ = cKDTree(v[max(loops, key=len), :2]).query(v[cand, :2])
+        keep &= d > SKIN_BORDER_CLEARANCE
     cand = cand[keep]
     if len(cand) < n:
         raise FacejaxError(f"the face has only {len(cand)} front-facing skin vertices clear of "
                            f"openings and landmarks; cannot pick {n} skin points")
-    # Farthest-point sampling, seeded with the landmarks so skin points fill the gaps between.
-    seed = v[lm] if len(lm) else v[cand[:1]]
-    dist = cKDTree(seed).query(v[cand])[0]
-    chosen = []
+    chosen = _muscle_points(face, cand, lm) if muscles else []
+    # Farthest-point sampling, seeded with the landmarks and the muscles' points so skin
+    # points fill the gaps between.
+    seeds = np.concatenate([lm, chosen]).astype(np.int64)
+    dist = cKDTree(v[seeds] if len(seeds) else v[cand[:1]]).query(v[cand])[0]
     for _ in range(n):
         j = int(np.argmax(dist))
         chosen.append(int(cand[j]))
         dist = np.minimum(dist, np.linalg.norm(v[cand] - v[cand[j]], axis=1))
     return np.array(chosen, dtype=np.int64)
+
+
+def _muscle_points(face, cand: np.ndarray, taken: np.ndarray) -> list[int]:
+    """Candidate vertices at the insertion centres of the muscles nothing in ``taken`` covers.
+
+    Farthest-point sampling alone leaves a muscle whose insertion sits between landmarks
+    (mentalis either side of the chin's midline, corrugator above the brow) with one point
+    shared with its partner or none, so its activation is told apart only through its
+    neighbours' motion. Each linear or sheet muscle whose centre lies farther than
+    :data:`SKIN_MUSCLE_COVER` from every vertex in ``taken`` and every point chosen here gets
+    the candidate nearest its centre, if that lies within the insertion radius.
+    """
+    from scipy.spatial import cKDTree
+
+    from facejax.muscles.anatomy import place_muscles
+
+    v = face.vertices
+    chosen: list[int] = []
+    tree = cKDTree(v[cand])
+    for g in place_muscles(face):
+        if g.kind == "sphincter":
+            continue
+        near = np.concatenate([taken, chosen]).astype(np.int64)
+        if len(near) and np.linalg.norm(v[near] - g.centre, axis=1).min() < SKIN_MUSCLE_COVER:
+            continue
+        d, j = tree.query(g.centre)
+        if d < g.radius and int(cand[j]) not in chosen and int(cand[j]) not in taken:
+            chosen.append(int(cand[j]))
+    return chosen
 
 
 def default_landmark_vertices(face, nskin: int = DEFAULT_SKIN_POINTS) -> np.ndarray:
