@@ -128,7 +128,7 @@ default)::
     fb_threshold_px = 2.0       # forward-backward error above which the flow fails, px
     min_confidence = 0.2        # a point below this confidence counts as lost
     reinit = true               # re-acquire lost points (else they stay at confidence 0)
-    extra_points = 80           # skin points tracked beyond the 68 landmarks
+    extra_points = 80           # skin points spread beyond the 68 landmarks and the muscles' own
     shape_prior = true          # predict failed points by the model's shape space
     # landmark_model = <none>   # OpenCV Facemark model file (init = facemark)
     # landmarks_file = <none>   # first-frame landmark file (init = file)
@@ -757,7 +757,7 @@ class TrackingConfig(Section):
                                 POSITIVE)
     min_confidence: float = _f(0.2, "a point below this confidence counts as lost", UNIT)
     reinit: bool = _f(True, "re-acquire lost points (else they stay at confidence 0)")
-    extra_points: int = _f(80, "skin points tracked beyond the 68 landmarks",
+    extra_points: int = _f(80, "skin points spread beyond the 68 landmarks and the muscles' own",
                            Interval(0, 100_000))
     shape_prior: bool = _f(True, "predict failed points by the model's shape space")
     landmark_model: str | None = _f(None, "OpenCV Facemark model file (init = facemark)",

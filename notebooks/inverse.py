@@ -79,7 +79,7 @@ def save(fig, name):
 #
 # A smile with raised brows (AU1 + AU2 + AU6 + AU12) eases in from neutral and holds. `synth`'s
 # rollout is the full model's dynamics (activation dynamics and tissue lag included); the fit
-# sees only the projected 2D points (68 iBUG landmarks and 80 skin points) and the camera.
+# sees only the projected 2D points (68 iBUG landmarks and 98 skin points) and the camera.
 
 # %%
 AUS = {"AU1": 0.6, "AU2": 0.6, "AU6": 0.7, "AU12": 0.8}

@@ -2,7 +2,7 @@
 
     python experiments/bench/bench_tracking.py [--json PATH] [--frames N] [--repeats R]
 
-A clip of the generic face (Loop level 1, 68 iBUG landmarks + 80 skin points) is rendered with
+A clip of the generic face (Loop level 1, 68 iBUG landmarks + 98 skin points) is rendered with
 the known camera under a ±15° head yaw over 2 s at 30 frames/s and encoded to MPEG-4 as
 ``facejax synth`` does. Every tracker runs on the same decoded frames; truth is the projection
 of the point vertices, and accuracy is over the points the renderer finds visible.

@@ -35,7 +35,7 @@ SKIN_POINTS = 80  # skin points beyond the 68 landmarks (default_landmark_vertic
 def build_observer(cfg, progress=None, face=None, description: str = "transducer"):
     """``(built, observer)`` of ``cfg``: the face/tissue/muscles sections' model, its reduced
     basis (cached on disk; building it the first time takes minutes on level 0), the camera of
-    the camera section, and the 68 iBUG + 80 skin feature points."""
+    the camera section, and the 68 iBUG + 98 skin feature points (80 spread, 18 on muscles)."""
     import jax.numpy as jnp
 
     from facejax.experiments import build_face
