@@ -68,7 +68,7 @@ def test_windows_do_not_reach_across_the_mouth_slit(face_pixels):
     index, weight, _ = window_stencil(V, face.faces, pts, px, SIGMA_PX)
     outline = Path(V[np.asarray(face.ibug68)[48:60], :2])  # the lips' outer contour
     on_lips = outline.contains_points(V[pts, :2], radius=-0.002) | outline.contains_points(
-        V[pts, :2], radius=0.002)  # either orientation of the contour: its points included
+        V[pts, :2], radius=0.002)  # within 2 mm of it (the sign of radius follows its turn)
     lips = [k for k, v in enumerate(pts) if mouth[v] and on_lips[k]]
     assert len(lips) > 10
     averaged = 0

@@ -303,13 +303,13 @@ def skin_points(face, n: int = DEFAULT_SKIN_POINTS, muscles: bool = True) -> np.
 
     Candidates face the camera of a frontal view (normal z > :data:`SKIN_MIN_FACING`) and keep
     clear of eye and mouth openings (the mesh's rims), of the mesh border and of the named
-    landmarks. ``n`` of them are chosen by farthest-point sampling (in 3D) started from the
-    landmark set, so they fill the forehead, cheeks, chin and the skin around the mouth; then
+    landmarks, and also of the face's outline in the image plane of a frontal view. First
     (``muscles``) the ``m`` muscles' own (:func:`_muscle_points`: one at each insertion that
-    no landmark or point covers, so that each side of a bilateral muscle has its point;
-    m = 14 on the generic face). On
-    the generic face the choice is made among its level-0 vertices, so the same ids serve
-    every Loop level.
+    no landmark covers, so that each side of a bilateral muscle has its point; m = 18 on the
+    generic face), then ``n`` chosen by farthest-point sampling (in 3D) started from the
+    landmarks and those, so they fill the forehead, cheeks, chin and the skin around the
+    mouth. On the generic face the choice is made among its level-0 vertices, so the same ids
+    serve every Loop level.
     """
     from scipy.spatial import cKDTree
 
@@ -378,7 +378,7 @@ def _muscle_points(face, cand: np.ndarray, taken: np.ndarray) -> list[int]:
         if len(near) and np.linalg.norm(v[near] - g.centre, axis=1).min() < SKIN_MUSCLE_COVER:
             continue
         d, j = tree.query(g.centre)
-        if d < g.radius and int(cand[j]) not in chosen and int(cand[j]) not in taken:
+        if d < g.radius and int(cand[j]) not in chosen:
             chosen.append(int(cand[j]))
     return chosen
 
