@@ -90,6 +90,7 @@ def rigid_weights(ids, vertices=None, face=None) -> np.ndarray:
     too few rigid ones are confident).
     """
     from facejax.muscles.anatomy import place_muscles
+    from facejax.muscles.facial import insertion_weights
 
     ids = np.asarray(ids, dtype=np.int64)
     w = np.isin(ids, RIGID_IBUG).astype(float)
@@ -102,11 +103,10 @@ def rigid_weights(ids, vertices=None, face=None) -> np.ndarray:
             lo = v[lm["subnasale"], 1]
             hi = min(v[lm["ibug19"], 1], v[lm["ibug24"], 1]) - 0.006
             jaw = face.mandible[vert[skin]] > 0.05
-            p = v[vert[skin]]
-            moved = np.zeros(len(p), bool)
+            moved = np.zeros(int(skin.sum()), bool)
             for g in place_muscles(face):
                 if g.kind != "sphincter":
-                    moved |= np.linalg.norm(p - g.centre, axis=1) < g.radius
+                    moved |= insertion_weights(face, g)[vert[skin]] > 0
             w[skin] = ((y > lo) & (y < hi) & ~jaw & ~moved).astype(float)
     return w
 

@@ -292,12 +292,6 @@ def _generic_base(face):
     return None
 
 
-def _boundary_vertices(faces: np.ndarray) -> np.ndarray:
-    from facejax.mesh.landmarks import boundary_edges
-
-    return np.unique(boundary_edges(faces))
-
-
 def skin_points(face, n: int = DEFAULT_SKIN_POINTS, muscles: bool = True) -> np.ndarray:
     """(n + m,) vertex indices of front-facing skin points, deterministic per mesh.
 
@@ -322,7 +316,9 @@ def skin_points(face, n: int = DEFAULT_SKIN_POINTS, muscles: bool = True) -> np.
     keep = normals[cand, 2] > SKIN_MIN_FACING
     rims = [np.asarray(r, dtype=np.int64) for r in face.rims.values() if len(r)]
     avoid = [(np.concatenate(rims), SKIN_RIM_CLEARANCE)] if rims else []
-    avoid.append((_boundary_vertices(face.faces), SKIN_BORDER_CLEARANCE))
+    loops = boundary_loops(face.faces)
+    if loops:
+        avoid.append((np.unique(np.concatenate(loops)), SKIN_BORDER_CLEARANCE))
     lm = np.array(sorted(set(face.landmarks.values())), dtype=np.int64)
     if len(lm):
         avoid.append((lm, SKIN_LANDMARK_CLEARANCE))
@@ -334,7 +330,6 @@ def skin_points(face, n: int = DEFAULT_SKIN_POINTS, muscles: bool = True) -> np.
     # (under the chin, over the forehead) a point 16 mm from the border in 3D is 9 mm from it
     # in the image, and its template holds the face's silhouette against the background,
     # which stays where the bone is as the skin slides (the chin under AU17).
-    loops = boundary_loops(face.faces)
     if loops:
         d, _ = cKDTree(v[max(loops, key=len), :2]).query(v[cand, :2])
         keep &= d > SKIN_BORDER_CLEARANCE
