@@ -85,38 +85,38 @@ class ReducedImplicitEuler(Integrator):
     cg_steps: int = 30
     cg_rtol: float = 1e-5
 
-    def coordinates(self, model: FaceModel, state: FaceState) -> jax.Array:
-        """(r,) m: ``state``'s positions projected onto the subspace (exact for the neutral
-        state and every state of a reduced rollout, which lie in it)."""
-        y = uncarry(model, state.x, state.pose) - self.rb.origin
-        return y.reshape(-1) @ self.rb.basis.reshape(-1, self.rb.rank)
-
     def step(self, model: FaceModel, state: FaceState, controls: Controls) -> FaceState:
-        dt = self.dt
-        q_prev = self.coordinates(model, state)
-        state, controls = advance_activation(model, state, controls, dt)
-        rb = self.rb
-        # x(q) = x0 + Φc q for this step's pose: carrying the modes once per step keeps the
-        # rotation out of the energy evaluations (~5 ms of each on level 1).
-        # Φc as a (3 nfree, r) matrix: XLA:CPU's products with the (nfree, 3, r) array are 5x
-        # slower. The barrier materialises x0 and Φc once: fused into the energy's gathers,
-        # their rotations would be recomputed in each (measured on level 1: 47 against 40 ms
-        # for a step's two energy gradients).
-        x0, phi = jax.lax.optimization_barrier((
-            positions(model, rb, controls, jnp.zeros(rb.rank, rb.origin.dtype)),
-            carried_basis(model, rb, controls).reshape(-1, rb.rank)))
-        xhat = state.x + dt * state.v
-        b = (model.node_mass[:, None] * (xhat - x0)).reshape(-1) @ phi
-        args = (model, controls, x0, phi, b, q_prev, self.mass, self.damping)
-        opts = (dt, self.iterations, self.tol, self.cg_steps, self.cg_rtol)
+        state, controls, args = self.step_problem(model, state, controls)
+        opts = (self.dt, self.iterations, self.tol, self.cg_steps, self.cg_rtol)
         # (Starting from qₙ, not an extrapolation: an inexact solve from a guess with more
         # momentum than qₙ let a smile run away on level 1.)
         matrices = jax.lax.stop_gradient((self.newton_matrix(model, controls),
                                           self.neutral_inverse))
-        q = _solve_step(args, jax.lax.stop_gradient(q_prev), matrices, opts)
-        x = x0 + (phi @ q).reshape(x0.shape)
-        return state.replace(x=x, v=(x - state.x) / dt, t=state.t + dt,
+        q = _solve_step(args, jax.lax.stop_gradient(args[6]), matrices, opts)
+        x = lattice(args, q)
+        return state.replace(x=x, v=(x - state.x) / self.dt, t=state.t + self.dt,
                              pose=kinematic_pose(controls))
+
+    def step_problem(self, model: FaceModel, state: FaceState, controls: Controls):
+        """``(state, controls, args)``: the state and controls with the activations advanced
+        over the step, and the ``args`` of its :func:`step_energy` (``args[6]`` is qₙ)."""
+        dt = self.dt
+        rb = self.rb
+        y_prev = uncarry(model, state.x, state.pose) - rb.origin
+        state, controls = advance_activation(model, state, controls, dt)
+        # x(q) = x0 + R (Φ q): the modes turn with the mandible node by node (the lids' shift
+        # is a translation, in x0), so the carried modes RΦ are never formed; qₙ = Φᵀ yₙ and
+        # the inertial term b = (RΦ)ᵀ M (x̂ − x0) come from one product with Φ together.
+        # (Measured on level 1, alternating old and new in one process: 24–27 against
+        # 29–35 ms per frame of a 30-frame smile, when forming RΦ each step.)
+        x0 = positions(model, rb, controls, jnp.zeros(rb.rank, rb.origin.dtype))
+        turn = jax.lax.optimization_barrier(mode_turn(model, controls))
+        xhat = state.x + dt * state.v
+        load = rotate_modes(turn, model.node_mass[:, None] * (xhat - x0), inverse=True)
+        phi = rb.basis.reshape(-1, rb.rank)
+        q_prev, b = (jnp.stack([y_prev.reshape(-1), load.reshape(-1)], axis=1).T @ phi)
+        return state, controls, (model, controls, x0, phi, turn, b, q_prev, self.mass,
+                                 self.damping)
 
     def newton_matrix(self, model: FaceModel, controls: Controls) -> jax.Array:
         """(r, r) N/m: the step Hessian estimated for ``controls``."""
@@ -127,31 +127,45 @@ class ReducedImplicitEuler(Integrator):
             self.step_hessian.shape)
 
 
-def carried_basis(model: FaceModel, rb: ReducedBasis, controls: Controls) -> jax.Array:
-    """(nfree, 3, r): :func:`facejax.reduced.subspace_jacobian` computed directly, each mode
-    rotated with the mandible (the lids' shift is a translation, so it leaves the modes):
-    0.6 against 6.9 ms for its forward-mode Jacobian on level 1, the same values."""
+def mode_turn(model: FaceModel, controls: Controls):
+    """``(cos, sin, axis)``: each free node's rotation with the mandible under ``controls``
+    ((nfree,), (nfree,), (3,)), the rotation :func:`facejax.reduced.carry` gives its
+    displacements."""
     _, axis = _hinge(model)
     angle = controls.jaw * jnp.tile(model.mandible, model.nlayer)
-    c, s = jnp.cos(angle)[:, None, None], jnp.sin(angle)[:, None, None]
-    phi = rb.basis
-    along = jnp.einsum("nkr,k->nr", phi, axis)[:, None, :] * axis[None, :, None]
-    cross = jnp.cross(axis[None, :, None], phi, axisa=1, axisb=1, axisc=1)
-    return phi * c + cross * s + along * (1.0 - c)
+    return jnp.cos(angle), jnp.sin(angle), axis
+
+
+def rotate_modes(turn, v: jax.Array, inverse: bool = False) -> jax.Array:
+    """(nfree, 3): displacements ``v`` (nfree, 3) turned node by node by ``turn``
+    (:func:`mode_turn`; ``inverse``: turned back), by Rodrigues' formula."""
+    c, s, axis = turn
+    s = -s if inverse else s
+    along = (v @ axis)[:, None] * axis
+    return v * c[:, None] + jnp.cross(axis, v) * s[:, None] + along * (1.0 - c)[:, None]
+
+
+def lattice(args, q: jax.Array) -> jax.Array:
+    """(nfree, 3) m: the lattice ``x0 + R Φ q`` of a step's ``args`` (see :func:`step_energy`)
+    at reduced coordinates ``q`` (r,)."""
+    x0, phi, turn = args[2:5]
+    return x0 + rotate_modes(turn, (phi @ q).reshape(x0.shape))
 
 
 def step_energy(q: jax.Array, args, dt: float) -> jax.Array:
     """E(q), J: backward Euler's incremental potential in the subspace, up to a constant.
 
-    ``args = (model, controls, x0, phi, b, q_prev, mass, damping)``: the lattice is
-    ``x0 + phi @ q`` (the subspace carried to the step's pose: (nfree, 3) m and (3 nfree, r)),
-    ``b = phiᵀ M (x̂ − x0)`` the inertial prediction pulled back to it.
+    ``args = (model, controls, x0, phi, turn, b, q_prev, mass, damping)``: the lattice is
+    :func:`lattice` ``x0 + R Φ q`` (``x0`` (nfree, 3) m the step's pose of the neutral face,
+    ``phi`` (3 nfree, r) the modes, ``turn`` their rotation with the mandible, from
+    :func:`mode_turn`), ``b = (RΦ)ᵀ M (x̂ − x0)`` the inertial prediction pulled back to it.
     """
-    model, controls, x0, phi, b, q_prev, mass, damping = args
+    model, controls = args[:2]
+    b, q_prev, mass, damping = args[5:]
     dq = q - q_prev
     inertia = (0.5 * q @ (mass @ q) - q @ b) / dt**2
     return (inertia + 0.5 * dq @ (damping @ dq) / dt
-            + potential_energy(model, x0 + (phi @ q).reshape(x0.shape), controls))
+            + potential_energy(model, lattice(args, q), controls))
 
 
 def _dense_solve(matrix, precond, b):

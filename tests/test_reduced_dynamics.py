@@ -82,3 +82,40 @@ def test_reduced_rollout_gradient_matches_finite_differences(patch_model):
         return jnp.sum(w * traj.x[-1])
 
     check_grads(objective, (1.5,), order=1, modes=("fwd", "rev"), eps=1e-4, rtol=1e-4)
+
+
+def test_reduced_step_turns_its_modes_with_the_jaw():
+    """The step's lattice x0 + RΦq (the modes turned node by node, never formed as RΦ) is the
+    subspace carried to the jaw's pose, and its incremental potential is backward Euler's
+    ½‖x(q) − x̂‖²_M / dt² + ½ Δqᵀ C Δq / dt + Π(x(q)) up to a constant, with the jaw moving
+    and the tissue in motion (so the pulled-back inertial term turns the right way)."""
+    from conftest import _jaw_patch
+
+    from facejax.face import potential_energy
+    from facejax.reduced_dynamics import lattice, step_energy
+
+    _, model, rb = _jaw_patch()
+    rng = np.random.default_rng(1)
+    integ = reduced_integrator(model, rb, FRAME)
+    c = Controls.zeros(model).replace(jaw=jnp.asarray(0.3))
+    start = FaceState.rest(model).replace(
+        x=R.positions(model, rb, Controls.zeros(model).replace(jaw=jnp.asarray(0.2)),
+                      jnp.asarray(rng.normal(size=rb.rank) * 1e-3)),
+        v=jnp.asarray(rng.normal(size=(model.nfree, 3)) * 1e-2), pose=jnp.array([0.2, 0, 0]))
+    _, c, args = integ.step_problem(model, start, c)
+    q1, q2 = (jnp.asarray(rng.normal(size=rb.rank) * 1e-3) for _ in range(2))
+    np.testing.assert_allclose(lattice(args, q1), R.positions(model, rb, c, q1), atol=1e-15)
+    xhat = start.x + FRAME * start.v
+    q_prev = args[6]
+
+    def direct(q):
+        d = lattice(args, q) - xhat
+        dq = q - q_prev
+        return (0.5 * jnp.sum(model.node_mass[:, None] * d * d) / FRAME**2
+                + 0.5 * dq @ (integ.damping @ dq) / FRAME
+                + potential_energy(model, lattice(args, q), c))
+
+    expect = direct(q1) - direct(q2)
+    assert abs(float(expect)) > 1e-6
+    got = step_energy(q1, args, FRAME) - step_energy(q2, args, FRAME)
+    np.testing.assert_allclose(got, expect, rtol=1e-9)
