@@ -52,7 +52,7 @@ from facejax.muscles.facial import entry_energies
 from facejax.stiffness import projected_hessian
 from facejax.tissue import forces as tf
 
-BASIS_VERSION = 2
+BASIS_VERSION = 3
 _FIELDS = ("origin", "basis", "singular", "stiffness_inv")
 
 
@@ -332,7 +332,10 @@ def build_basis(model: FaceModel, max_rank: int = 96, rtol: float = 2e-4,
     from facejax.controls import face_controls
 
     dtype = model.rest.dtype
-    full = EquilibriumSolver(newton_steps=16, tol=1e-8, cg_rtol=1e-3, cg_max_steps=300)
+    # 60 Newton steps: with 16, the jaw's snapshots at 0.3 and 0.5 rad stopped 1.0 and 0.58 N
+    # short (largest nodal force) and 0.96 and 2.29 mm from their equilibria on level 0; 60
+    # reach 4e-5 N (the others stop at the tolerance long before).
+    full = EquilibriumSolver(newton_steps=60, tol=1e-8, cg_rtol=1e-3, cg_max_steps=300)
     neutral = equilibrium(model, Controls.zeros(model), solver=EquilibriumSolver())
     origin = neutral.x
     nmuscle = model.muscles.nmuscle

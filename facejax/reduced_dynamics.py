@@ -21,10 +21,17 @@ Barbič & James; the full step freezes C at the start of each step instead). The
 unknowns are solved by Newton iterations with a matrix interpolated in the controls from
 reduced Hessians precomputed at each control's equilibria (:func:`control_stiffness`), each
 update back-tracked on E, so a step with one update costs one full-lattice energy gradient
-and one energy value per trial point (~12 and ~9 ms on level 1) and no sparse solve: 24–31 ms
-per 1/30 s step of a smile on level 1 (measured on this 2-core CPU, whose speed varies by
-~30 % from day to day). A step's solution is differentiated by the implicit
+and one energy value per trial point (~8 and ~5 ms on level 1) and no sparse solve: 16–36 ms
+per 1/30 s frame of a smile on level 1 (measured on this 2-core CPU on 2026-12-21, whose speed
+varied twofold within the hour). A step's solution is differentiated by the implicit
 function theorem (one small CG solve per tangent, preconditioned by the Newton matrix).
+
+The time is in those two energy evaluations. Tried on level 1, measured and not used: the 84
+leading modes of the 96 (no speed-up); an optimized cubature of the tissue energy (An, Kim &
+James 2008), whose reduced forces were still 15 % off on its training poses with 550
+elements, a smile's skin 4.1 mm off the exact step; the energies on x, y, z component arrays
+(twice as slow as on (n, 3) rows); XLA:CPU's fusion emitters (~10 % faster steps, minutes of
+compilation).
 
 What the subspace cannot do: deformations outside the span of the snapshots (an arbitrary
 external push) are projected away; :func:`facejax.reduced.subspace_error` measures the span.

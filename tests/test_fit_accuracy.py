@@ -78,7 +78,8 @@ def _unmet(seed, reason, *marks):
 # error was chosen, gave 0.023 / 0.012 / 0.019. With the muscles' own skin points and the
 # border clearance in the image plane (2026-12-20, night), all eleven: 2031 0.010,
 # 4177 0.006, 7019 0.018, 3301 0.007, 5867 0.024, 8443 0.014, 6133 0.026, 9029 0.006,
-# 5928 0.023, 9651 0.011, 8325 0.015.
+# 5928 0.023, 9651 0.011, 8325 0.015; the same with the basis's snapshots solved to
+# convergence (2026-12-21), but 8325 0.016.
 _FRESH = tuple(pytest.param(s, marks=pytest.mark.slow)
                for s in (3301, 5867, 8443, 6133, 9029, 5928, 9651, 8325))
 _CHIN_JAW = ("with the jaw open (AU26), the two mentalis skin points (ids 83, 82) are tracked "
@@ -112,10 +113,12 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
     # 0.069 on the first five, and every clip with AU17 (chin raiser) missed: one chin point on
     # the midline, 9 px above the outline, could not tell mentalis left from right and was
     # tracked at a quarter of its motion (5867 0.113, 5928 0.083).
+    # With the basis's snapshots solved to convergence (2026-12-21) 3301 went from 0.040 to
+    # 0.037, 8443 from 0.051 to 0.049 and 5928 from 0.041 to 0.042; the rest stayed.
     4177, 7019, 9029,  # 0.036, 0.038, 0.042
-    3301, 8443,  # 0.040, 0.051
+    3301, 8443,  # 0.037, 0.049
     9651, 8325,  # 0.028, 0.051 (drawn after the robust error was chosen)
-    5867, 5928,  # 0.055, 0.041 (AU17)
+    5867, 5928,  # 0.055, 0.042 (AU17)
     _unmet(6133, "measured 0.074: " + _CHIN_JAW),
 ])
 def test_tracked_video_features_recover_activations(tmp_path, seed):
