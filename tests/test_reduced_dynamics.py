@@ -98,15 +98,16 @@ def test_reduced_step_turns_its_modes_with_the_jaw():
     rng = np.random.default_rng(1)
     integ = reduced_integrator(model, rb, FRAME)
     c = Controls.zeros(model).replace(jaw=jnp.asarray(0.3))
+    q_start = jnp.asarray(rng.normal(size=rb.rank) * 1e-3)
     start = FaceState.rest(model).replace(
-        x=R.positions(model, rb, Controls.zeros(model).replace(jaw=jnp.asarray(0.2)),
-                      jnp.asarray(rng.normal(size=rb.rank) * 1e-3)),
+        x=R.positions(model, rb, Controls.zeros(model).replace(jaw=jnp.asarray(0.2)), q_start),
         v=jnp.asarray(rng.normal(size=(model.nfree, 3)) * 1e-2), pose=jnp.array([0.2, 0, 0]))
     _, c, args = integ.step_problem(model, start, c)
     q1, q2 = (jnp.asarray(rng.normal(size=rb.rank) * 1e-3) for _ in range(2))
     np.testing.assert_allclose(lattice(args, q1), R.positions(model, rb, c, q1), atol=1e-15)
     xhat = start.x + FRAME * start.v
     q_prev = args[6]
+    np.testing.assert_allclose(q_prev, q_start, atol=1e-15)  # the state's own coordinates
 
     def direct(q):
         d = lattice(args, q) - xhat
