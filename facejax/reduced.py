@@ -20,7 +20,7 @@ differentiated by the implicit function theorem (one small CG solve per tangent)
 The basis comes from full-model snapshots (:func:`build_basis`): the static response of every
 control alone at full strength, each left/right muscle pair together, the six basic
 expressions, jaw and lid positions, and the linear responses (tangents) to every control at
-neutral, compressed by SVD. It is built once per face (~1.5 minutes on level 0, 2 cores) and
+neutral, compressed by SVD. It is built once per face (~2 minutes on level 0, 2 cores) and
 cached on disk (:func:`load_or_build_basis`).
 :func:`subspace_error` measures the restriction against the full solve.
 """
