@@ -85,7 +85,8 @@ _FRESH = tuple(pytest.param(s, marks=pytest.mark.slow)
 _CHIN_JAW = ("with the jaw open (AU26), the two mentalis skin points (ids 83, 82) are tracked "
              "3.2 and 1.0 px further down than the skin moves, and the reduced model itself "
              "prefers less mentalis with the jaw open (noise-free 0.026, mentalis 0.35-0.40 "
-             "against 0.51; the fit's residual is 0.042 px against 0.060 at the truth), so "
+             "against 0.51; the fit's residual is 0.042 px against 0.060 at the truth: the "
+             "96-mode basis is 0.3 mm off the full equilibrium at those points), so "
              "mentalis comes out at 0.04-0.21")
 
 
