@@ -58,7 +58,7 @@ from facejax.face import (
     potential_energy,
 )
 from facejax.integrate import _MAX_HALVINGS, Integrator, step_dissipation
-from facejax.reduced import ReducedBasis, coupling_columns, positions, snapshot_count, uncarry
+from facejax.reduced import ReducedBasis, carry, coupling_columns, snapshot_count, uncarry
 
 
 class ReducedImplicitEuler(Integrator):
@@ -116,7 +116,7 @@ class ReducedImplicitEuler(Integrator):
         # the inertial term b = (RΦ)ᵀ M (x̂ − x0) come from one product with Φ together.
         # (Measured on level 1, alternating old and new in one process: 24–27 against
         # 29–35 ms per frame of a 30-frame smile, when forming RΦ each step.)
-        x0 = positions(model, rb, controls, jnp.zeros(rb.rank, rb.origin.dtype))
+        x0 = carry(model, rb.origin, kinematic_pose(controls))  # x(0): no product with Φ
         turn = jax.lax.optimization_barrier(mode_turn(model, controls))
         xhat = state.x + dt * state.v
         load = rotate_modes(turn, model.node_mass[:, None] * (xhat - x0), inverse=True)
