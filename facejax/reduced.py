@@ -52,7 +52,7 @@ from facejax.muscles.facial import entry_energies
 from facejax.stiffness import projected_hessian
 from facejax.tissue import forces as tf
 
-BASIS_VERSION = 3
+BASIS_VERSION = 4
 _FIELDS = ("origin", "basis", "singular", "stiffness_inv")
 
 
@@ -324,11 +324,17 @@ def _snapshot_controls(model: FaceModel) -> np.ndarray:
     return np.stack(rows)
 
 
-def build_basis(model: FaceModel, max_rank: int = 96, rtol: float = 2e-4,
+def build_basis(model: FaceModel, max_rank: int = 160, rtol: float = 2e-4,
                 on_snapshot=None) -> ReducedBasis:
     """Snapshots of the full model (:func:`_snapshot_controls` equilibria and the tangents at
     neutral), un-carried to the jaw-closed frame, compressed by SVD: modes whose singular value
-    exceeds ``rtol`` × the largest, at most ``max_rank``. ``on_snapshot()`` ticks progress."""
+    exceeds ``rtol`` × the largest, at most ``max_rank``. ``on_snapshot()`` ticks progress.
+
+    The tolerance, not the cap, sets the rank (116 on level 0). A cap of 96 cut modes with
+    singular values down to 0.008 × the largest, and with them the chin's response to mentalis
+    with the jaw open: 0.31 mm off the full equilibrium at the mentalis points, against 0.11 mm
+    with all 116, and noise-free fits of AU17 with the jaw open came back at 0.026 RMSE instead
+    of 0.016."""
     from facejax.controls import face_controls
 
     dtype = model.rest.dtype

@@ -79,15 +79,15 @@ def _unmet(seed, reason, *marks):
 # border clearance in the image plane (2026-12-20, night), all eleven: 2031 0.010,
 # 4177 0.006, 7019 0.018, 3301 0.007, 5867 0.024, 8443 0.014, 6133 0.026, 9029 0.006,
 # 5928 0.023, 9651 0.011, 8325 0.015; the same with the basis's snapshots solved to
-# convergence (2026-12-21), but 8325 0.016.
+# convergence (2026-12-21), but 8325 0.016. With the basis's rank set by its SVD tolerance (116
+# modes on level 0, not capped at 96; 2026-12-21): 2031 0.009, 4177 0.007, 7019 0.016,
+# 3301 0.005, 5867 0.015, 8443 0.017, 6133 0.015, 9029 0.004, 5928 0.013, 9651 0.008,
+# 8325 0.018.
 _FRESH = tuple(pytest.param(s, marks=pytest.mark.slow)
                for s in (3301, 5867, 8443, 6133, 9029, 5928, 9651, 8325))
-_CHIN_JAW = ("with the jaw open (AU26), the two mentalis skin points (ids 83, 82) are tracked "
-             "3.2 and 1.0 px further down than the skin moves, and the reduced model itself "
-             "prefers less mentalis with the jaw open (noise-free 0.026, mentalis 0.35-0.40 "
-             "against 0.51; the fit's residual is 0.042 px against 0.060 at the truth: the "
-             "96-mode basis is 0.3 mm off the full equilibrium at those points), so "
-             "mentalis comes out at 0.04-0.21")
+_CHIN_JAW = ("with the jaw open (AU26), the mentalis skin point 83 is tracked 2.2 px further "
+             "down than the window average the fit models, at confidence 0.73, so mentalis "
+             "comes out at 0.05 / 0.21 against 0.51 (noise-free the same clip gives 0.015)")
 
 
 @pytest.mark.parametrize("seed", [2031, pytest.param(4177, marks=pytest.mark.slow),
@@ -115,12 +115,13 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
     # the midline, 9 px above the outline, could not tell mentalis left from right and was
     # tracked at a quarter of its motion (5867 0.113, 5928 0.083).
     # With the basis's snapshots solved to convergence (2026-12-21) 3301 went from 0.040 to
-    # 0.037, 8443 from 0.051 to 0.049 and 5928 from 0.041 to 0.042; the rest stayed.
-    4177, 7019, 9029,  # 0.036, 0.038, 0.042
-    3301, 8443,  # 0.037, 0.049
-    9651, 8325,  # 0.028, 0.051 (drawn after the robust error was chosen)
-    5867, 5928,  # 0.055, 0.042 (AU17)
-    _unmet(6133, "measured 0.074: " + _CHIN_JAW),
+    # 0.037, 8443 from 0.051 to 0.049 and 5928 from 0.041 to 0.042; the rest stayed. With the
+    # 116-mode basis (2026-12-21; 96 before, the values in brackets):
+    4177, 7019, 9029,  # 0.033, 0.039, 0.043 (0.036, 0.038, 0.042)
+    3301, 8443,  # 0.041, 0.051 (0.037, 0.049)
+    9651, 8325,  # 0.027, 0.053 (0.028, 0.051; drawn after the robust error was chosen)
+    5867, 5928,  # 0.058, 0.043 (0.055, 0.042; AU17)
+    _unmet(6133, "measured 0.073: " + _CHIN_JAW),
 ])
 def test_tracked_video_features_recover_activations(tmp_path, seed):
     """Features tracked from the rendered video: activation RMSE <= 0.06 (the points are
