@@ -13,21 +13,23 @@ orthonormal basis of tissue displacements, and ``carry`` moves every column rigi
 bone by the jaw and eyelid controls (so a basis vector learned with the jaw closed stays valid
 as the jaw opens: the subspace is co-rotational with the mandible). ``q`` minimises the full
 potential energy Π(x(q, c); c) — the same tissue, muscle, contact and gravity energies, only
-restricted — by BFGS in r ≈ 60–100 unknowns started from an r×r inverse Hessian (the neutral
+restricted — by BFGS in r ≈ 100–160 unknowns started from an r×r inverse Hessian (the neutral
 one, or :func:`tangent_stiffness_inv` at a nearby state), back-tracked on the energy, and is
 differentiated by the implicit function theorem (one small CG solve per tangent).
 
 The basis comes from full-model snapshots (:func:`build_basis`): the static response of every
-control alone at full strength, each left/right muscle pair together, the six basic
-expressions, jaw and lid positions, and the linear responses (tangents) to every control at
-neutral, compressed by SVD. It is built once per face (~2 minutes on level 0, 2 cores) and
-cached on disk (:func:`load_or_build_basis`).
+control alone at full strength, each left/right muscle pair together, each pair of the
+mouth's action units together, the six basic expressions, jaw and lid positions, and the
+linear responses (tangents) to every control at neutral, compressed by SVD (158 modes on
+level 0). It is built once per face (~2.5 minutes on level 0, 2 cores) and cached on disk
+(:func:`load_or_build_basis`).
 :func:`subspace_error` measures the restriction against the full solve.
 """
 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 from functools import partial
 from pathlib import Path
@@ -52,7 +54,7 @@ from facejax.muscles.facial import entry_energies
 from facejax.stiffness import projected_hessian
 from facejax.tissue import forces as tf
 
-BASIS_VERSION = 4
+BASIS_VERSION = 5
 _FIELDS = ("origin", "basis", "singular", "stiffness_inv")
 
 
@@ -288,7 +290,7 @@ def stationarity(model: FaceModel, rb: ReducedBasis, controls: Controls, q: jax.
 def _snapshot_controls(model: FaceModel) -> np.ndarray:
     """(nsnap, ncontrol) control vectors whose full equilibria span the basis."""
     from facejax.controls import CONTROL_NAMES, JAW_OPEN_MAX
-    from facejax.expressions import BASIC_EXPRESSIONS, expression_controls
+    from facejax.expressions import BASIC_EXPRESSIONS, au_controls, expression_controls
 
     n = len(CONTROL_NAMES)
     muscles = [i for i, name in enumerate(CONTROL_NAMES) if i < model.muscles.nmuscle]
@@ -321,7 +323,20 @@ def _snapshot_controls(model: FaceModel) -> np.ndarray:
     for e in BASIC_EXPRESSIONS:
         if e != "neutral":
             rows.append(np.asarray(expression_controls(e, 1.0), float))
+    # Every pair of the mouth's action units at full intensity: their muscles converge on the
+    # lips, the mouth corners and the chin, and in the biphasic tissue two of them together do
+    # not move it as the sum of each alone. Without these (2026-12-21, level 0), a fresh clip
+    # of AU12 and AU26 at 0.89 was 0.11 mm (mean) off the full equilibrium at the tracked
+    # points and its noise-free fit 0.060 RMSE off the truth (0.011 with them); AU17 with the
+    # jaw open, 0.030 -> 0.024 and 0.047 -> 0.029.
+    if model.muscles.nmuscle:
+        for a, b in itertools.combinations(MOUTH_AUS, 2):
+            rows.append(au_controls({a: 1.0, b: 1.0}))
     return np.stack(rows)
+
+
+# The lower-face action units of the lips, mouth corners and chin, and the jaw drop.
+MOUTH_AUS = ("AU10", "AU12", "AU13", "AU14", "AU15", "AU16", "AU17", "AU20", "AU23", "AU26")
 
 
 def build_basis(model: FaceModel, max_rank: int = 160, rtol: float = 2e-4,
@@ -330,11 +345,12 @@ def build_basis(model: FaceModel, max_rank: int = 160, rtol: float = 2e-4,
     neutral), un-carried to the jaw-closed frame, compressed by SVD: modes whose singular value
     exceeds ``rtol`` × the largest, at most ``max_rank``. ``on_snapshot()`` ticks progress.
 
-    The tolerance, not the cap, sets the rank (116 on level 0). A cap of 96 cut modes with
+    The tolerance, not the cap, sets the rank (158 on level 0). A cap of 96 cut modes with
     singular values down to 0.008 × the largest, and with them the chin's response to mentalis
     with the jaw open: 0.31 mm off the full equilibrium at the mentalis points, against 0.11 mm
-    with all 116, and noise-free fits of AU17 with the jaw open came back at 0.026 RMSE instead
-    of 0.016."""
+    with the 116 the tolerance kept of the snapshots without the mouth's pairs, and noise-free
+    fits of AU17 with the jaw open came back at 0.026 RMSE instead of 0.015 (0.008 with the
+    pairs)."""
     from facejax.controls import face_controls
 
     dtype = model.rest.dtype

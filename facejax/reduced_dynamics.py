@@ -17,7 +17,7 @@ incremental potential restricted to it,
 exactly for the inertia (``Mr = ΦᵀMΦ``, since the carry is rigid per bone) and the full
 nonlinear potential Π (tissue, biphasic springs, volume, contact, muscles, gravity), with the
 Rayleigh damping restricted once at the neutral face (``C_r = ΦᵀCΦ``, the reduced damping of
-Barbič & James; the full step freezes C at the start of each step instead). The r ≈ 60–100
+Barbič & James; the full step freezes C at the start of each step instead). The r ≈ 100–160
 unknowns are solved by Newton iterations with a matrix interpolated in the controls from
 reduced Hessians precomputed at each control's equilibria (:func:`control_stiffness`), each
 update back-tracked on E, so a step with one update costs one full-lattice energy gradient

@@ -82,16 +82,44 @@ def _unmet(seed, reason, *marks):
 # convergence (2026-12-21), but 8325 0.016. With the basis's rank set by its SVD tolerance (116
 # modes on level 0, not capped at 96; 2026-12-21): 2031 0.009, 4177 0.007, 7019 0.016,
 # 3301 0.005, 5867 0.015, 8443 0.017, 6133 0.015, 9029 0.004, 5928 0.013, 9651 0.008,
-# 8325 0.018.
+# 8325 0.018. With each pair of the mouth's action units in the snapshots (158 modes): 2031 0.010,
+# 4177 0.004, 7019 0.016, 3301 0.003, 5867 0.016, 8443 0.017, 6133 0.008, 9029 0.002,
+# 5928 0.012, 9651 0.009, 8325 0.018.
 _FRESH = tuple(pytest.param(s, marks=pytest.mark.slow)
                for s in (3301, 5867, 8443, 6133, 9029, 5928, 9651, 8325))
-_CHIN_JAW = ("with the jaw open (AU26), the mentalis skin point 83 is tracked 2.2 px further "
-             "down than the window average the fit models, at confidence 0.73, so mentalis "
-             "comes out at 0.05 / 0.21 against 0.51 (noise-free the same clip gives 0.015)")
+
+# Seven seeds from 20000 on whose draw holds AU17 or AU26 (6133's miss), drawn on 2026-12-21 to
+# check that clip's diagnosis; they were then used to choose the mouth's pair snapshots (with the
+# 116-mode basis before them: noise-free 0.089 / 0.061 / 0.060 / 0.047 / 0.030 / 0.019 / 0.006
+# on 20000 / 20038 / 20012 / 20014 / 20052 / 20025 / 20009; tracked 0.111 / 0.125 / 0.091 /
+# 0.074 / 0.097 / 0.079 / 0.013), so they are not fresh, and they show where the targets are
+# not met yet.
+_DIMPLER = ("buccinator (AU14, the dimpler) and risorius (AU20) pull the mouth corner along "
+            "nearly the same image direction: fitted to the points the reduced model itself "
+            "projects at the truth (116 modes), 20000 still gave 0.069, buccinator 0.44 against "
+            "0.74 and risorius 0.21 against 0")
+_DRAWN_1221_NOISE_FREE = (
+    pytest.param(20012, marks=pytest.mark.slow),  # 0.011: AU12, AU26 at 0.89, AU1
+    pytest.param(20014, marks=pytest.mark.slow),  # 0.029: AU20, AU12, AU17
+    pytest.param(20052, marks=pytest.mark.slow),  # 0.024: AU2, AU17, AU26
+    pytest.param(20025, marks=pytest.mark.slow),  # 0.014: AU26, AU10, AU17
+    pytest.param(20009, marks=pytest.mark.slow),  # 0.006: AU1, AU26, AU6
+    _unmet(20000, "measured 0.088 (AU14 0.74, AU10, AU17): " + _DIMPLER, pytest.mark.slow),
+    _unmet(20038, "measured 0.049 (AU26 0.89, AU17, AU14 0.45): " + _DIMPLER, pytest.mark.slow),
+)
+_DRAWN_1221_TRACKED = (
+    20052, 20025, 20009,  # 0.043, 0.053, 0.013
+    _unmet(20000, "measured 0.112: " + _DIMPLER),
+    _unmet(20038, "measured 0.101: " + _DIMPLER),
+    _unmet(20012, "measured 0.091 with AU12 and AU26 at 0.89 (the mouth wide open); "
+           "noise-free 0.011, so it is the tracker's error; not diagnosed further"),
+    _unmet(20014, "measured 0.071 (AU20, AU12, AU17; noise-free 0.029); not diagnosed"),
+)
 
 
 @pytest.mark.parametrize("seed", [2031, pytest.param(4177, marks=pytest.mark.slow),
-                                  pytest.param(7019, marks=pytest.mark.slow), *_FRESH])
+                                  pytest.param(7019, marks=pytest.mark.slow), *_FRESH,
+                                  *_DRAWN_1221_NOISE_FREE])
 def test_noise_free_landmarks_recover_activations(tmp_path, seed):
     """Projected ground-truth points: activation RMSE <= 0.03, mean residual <= 0.3 px."""
     from facejax.fit.io import read_features, read_truth
@@ -116,12 +144,13 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
     # tracked at a quarter of its motion (5867 0.113, 5928 0.083).
     # With the basis's snapshots solved to convergence (2026-12-21) 3301 went from 0.040 to
     # 0.037, 8443 from 0.051 to 0.049 and 5928 from 0.041 to 0.042; the rest stayed. With the
-    # 116-mode basis (2026-12-21; 96 before, the values in brackets):
-    4177, 7019, 9029,  # 0.033, 0.039, 0.043 (0.036, 0.038, 0.042)
-    3301, 8443,  # 0.041, 0.051 (0.037, 0.049)
-    9651, 8325,  # 0.027, 0.053 (0.028, 0.051; drawn after the robust error was chosen)
-    5867, 5928,  # 0.058, 0.043 (0.055, 0.042; AU17)
-    _unmet(6133, "measured 0.073: " + _CHIN_JAW),
+    # basis's rank set by its tolerance and each pair of the mouth's action units in its
+    # snapshots (158 modes, 2026-12-21; 96 modes before, the values in brackets):
+    4177, 7019, 9029,  # 0.037, 0.038, 0.041 (0.036, 0.038, 0.042)
+    3301, 8443,  # 0.038, 0.048 (0.037, 0.049)
+    9651, 8325,  # 0.027, 0.050 (0.028, 0.051; drawn after the robust error was chosen)
+    5867, 5928, 6133,  # 0.058, 0.039, 0.047 (0.055, 0.042, 0.074; AU17, 6133 with AU26)
+    *_DRAWN_1221_TRACKED,
 ])
 def test_tracked_video_features_recover_activations(tmp_path, seed):
     """Features tracked from the rendered video: activation RMSE <= 0.06 (the points are
