@@ -38,6 +38,11 @@ NOISE_PX = 0.5
 EXPRESSION_ENERGY = 2e-3
 JAW_SCALE = 0.3
 HUBER_PX = 2.0
+# The tracker's prior keeps the basis's leading modes only: with all 158 of the basis with the
+# mouth's pair snapshots, the shape fitted to the tracked points followed their errors, and the
+# 68 landmarks of the smile-to-surprise clip were tracked at 0.45 / 1.62 px (mean / p95; 0.37 /
+# 1.18 with the 96-mode basis).
+SHAPE_MODES = 96
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,19 +62,22 @@ class ShapeModel:
         return self.modes.shape[-1]
 
 
-def shape_model(surface_faces, model, basis, points, max_distance: float = 0.003) -> ShapeModel:
+def shape_model(surface_faces, model, basis, points, max_distance: float = 0.003,
+                max_modes: int = SHAPE_MODES) -> ShapeModel:
     """:class:`ShapeModel` at face-frame ``points`` (n, 3) m of a :class:`facejax.face.
     FaceModel` with skin triangles ``surface_faces`` (f, 3) and its :class:`facejax.reduced.
     ReducedBasis`: the modes and mandible weights are interpolated (barycentric) at each
     point's nearest place on the model's neutral skin, so the points may lie on another
     Loop level of the same face. The mean is ``points`` itself. A point that is NaN or farther
-    than ``max_distance`` (m) from the skin gets NaN and takes no part in the fit."""
+    than ``max_distance`` (m) from the skin gets NaN and takes no part in the fit. Only the
+    basis's leading ``max_modes`` modes are used, with the stiffness restricted to them."""
     import trimesh
 
     points = np.asarray(points, np.float64)
     nv = model.nvert
     skin = np.asarray(basis.origin, np.float64)[:nv]
-    modes = np.asarray(basis.basis, np.float64)[:nv]
+    r = min(max_modes, basis.rank)
+    modes = np.asarray(basis.basis, np.float64)[:nv, :, :r]
     mandible = np.asarray(model.mandible, np.float64)
     ok = np.isfinite(points).all(1)
     mean = np.full_like(points, np.nan)
@@ -86,7 +94,7 @@ def shape_model(surface_faces, model, basis, points, max_distance: float = 0.003
         point_modes[idx] = np.einsum("nc,ncdr->ndr", bary, modes[corners])
         point_mandible[idx] = np.einsum("nc,nc->n", bary, mandible[corners])
     hinv = np.asarray(basis.stiffness_inv, np.float64)
-    k = np.linalg.inv(0.5 * (hinv + hinv.T))
+    k = np.linalg.inv(0.5 * (hinv + hinv.T))[:r, :r]
     w, u = np.linalg.eigh(0.5 * (k + k.T))
     L = (u * np.sqrt(np.maximum(w, 0.0))).T
     hinge = np.asarray(model.hinge, np.float64)
