@@ -60,7 +60,7 @@ from facejax.expressions import timeline_from_dict  # noqa: E402
 from facejax.fit.frame import FitSettings, fit_frames  # noqa: E402
 from facejax.fit.io import read_features, read_truth  # noqa: E402
 from facejax.fit.observe import FIT_CONTROLS  # noqa: E402
-from facejax.fit.uncertainty import frame_std, identifiability  # noqa: E402
+from facejax.fit.uncertainty import STD_LIMIT, frame_std, identifiability  # noqa: E402
 
 SMALL = os.environ.get("FACEJAX_NOTEBOOK_SMALL", "") not in ("", "0")
 DURATION, FPS = (0.4, 10.0) if SMALL else (1.0, 15.0)
@@ -115,21 +115,21 @@ print(f"{nframe} frames, {feats.uv.shape[1]} feature points")
 _, obs = observer_for(feats.face, feats.camera, feats.vertices)
 fit = fit_frames(obs, feats.uv, feats.confidence, feats.head_pose, FitSettings())
 std, fisher, sigma = frame_std(obs, fit, feats.uv, feats.confidence)
-ident = identifiability(fisher, float(np.median(sigma)))
+ident = identifiability(fisher, sigma)
 nm = truth_act.shape[1]
-keep = [i for i in range(nm) if FIT_CONTROLS[i] not in ident["unidentifiable"]]
+keep = std[:, :nm] <= STD_LIMIT  # (frame, muscle): where the features identify it
 
 
 def activation_rmse(u):
-    """RMSE over the identifiable muscles and all frames."""
-    return float(np.sqrt(np.mean((u[:, keep] - truth_act[:, keep]) ** 2)))
+    """RMSE over the frames and muscles the features identify."""
+    return float(np.sqrt(np.mean((u[:, :nm][keep] - truth_act[keep]) ** 2)))
 
 
 print(f"compile {fit.compile_s:.0f} s, then {fit.seconds_per_frame:.2f} s per frame; "
       f"Gauss–Newton steps per frame {fit.iterations.tolist()}; "
       f"converged {int(fit.converged.sum())}/{nframe}")
 print(f"mean residual {np.mean(fit.residual_px):.3f} px; activation RMSE "
-      f"{activation_rmse(fit.u):.4f} over {len(keep)} identifiable muscles")
+      f"{activation_rmse(fit.u):.4f} over the {keep.mean():.0%} of frames × muscles identified")
 
 # %%
 shown = np.argsort(-truth_act.max(0))[:6]
@@ -154,9 +154,10 @@ save(fig, "recovery.png")
 # %% [markdown]
 # ## Identifiability
 #
-# The control block of the inverse Fisher information at one pixel of feature noise: a control
-# with σ above 0.2 is one these features cannot pin down, and strongly correlated pairs are
-# ones they cannot tell apart (the report `facejax fit` writes as `identifiability.json`).
+# The control block of the inverse Fisher information, frame by frame at the fit's own noise
+# level: a control with σ above 0.2 is one these features cannot pin down in that frame, and
+# strongly correlated pairs are ones they cannot tell apart (the report `facejax fit` writes as
+# `identifiability.json`; the bars are each control's median σ over the frames).
 
 # %%
 sd = np.array([ident["std"][n] for n in FIT_CONTROLS])
@@ -167,7 +168,7 @@ ax.axhline(0.2, color="C3", lw=1, ls="--", label="identifiable below σ = 0.2")
 ax.set_yscale("log")
 ax.set_xticks(np.arange(len(sd)))
 ax.set_xticklabels(FIT_CONTROLS, rotation=75, ha="right", fontsize=7)
-ax.set_ylabel(f"σ at {ident['feature_noise_px']:.2f} px noise")
+ax.set_ylabel(f"median σ ({ident['feature_noise_px']:.2f} px noise)")
 ax.set_title("Per-control standard deviation (grey: not identifiable from these features)")
 ax.legend()
 fig.tight_layout()

@@ -255,6 +255,45 @@ def test_identifiability_names_controls_the_features_cannot_tell_apart():
     assert np.allclose(np.diag(cov), 0.25 / 4.0, rtol=1e-4)
 
 
+def test_control_std_does_not_depend_on_the_pose_units():
+    """The ridge that keeps F invertible is relative to each parameter's own information: the
+    head translation in metres (~10⁸ px²/m² of information) must not hide a weak direction
+    among the muscles, which it did with a ridge relative to F's mean diagonal."""
+    from facejax.fit.observe import NFIT
+    from facejax.fit.uncertainty import control_covariance
+
+    rng = np.random.default_rng(1)
+    j = rng.normal(size=(300, NFIT + 6))
+    j[:, 1] = j[:, 0] + 0.03 * rng.normal(size=300)  # nearly confused: σ ~ 30× the others
+    exact = np.sqrt(np.diag(np.linalg.inv(j.T @ j))[:NFIT])
+    for scale in (1.0, 1e4):  # translation columns in other units (px per m against per cm)
+        js = j.copy()
+        js[:, NFIT + 3:] *= scale
+        std = np.sqrt(np.diag(control_covariance(js.T @ js, 1.0)))
+        assert np.allclose(std, exact, rtol=1e-2), (scale, std[:2], exact[:2])
+
+
+def test_identifiability_judges_each_frame_at_its_own_solution():
+    """A pair the features tell apart in one frame of four and confuse in the other three is
+    named, with the number of frames; averaging the frames' information would hide it."""
+    from facejax.fit.observe import FIT_CONTROLS, NFIT
+    from facejax.fit.uncertainty import identifiability
+
+    rng = np.random.default_rng(2)
+    fishers = []
+    for k in range(4):
+        j = rng.normal(size=(200, NFIT + 6))
+        if k > 0:
+            j[:, 3] = j[:, 2] + 1e-4 * rng.normal(size=200)
+        fishers.append(j.T @ j)
+    rep = identifiability(np.stack(fishers), np.full(4, 0.5))
+    assert FIT_CONTROLS[2] in rep["unidentifiable"] and FIT_CONTROLS[3] in rep["unidentifiable"]
+    assert rep["frames_unidentifiable"][FIT_CONTROLS[2]] == 3
+    assert [FIT_CONTROLS[2], FIT_CONTROLS[3]] == rep["confused_pairs"][0][:2]
+    assert rep["weakest_frame"] in (1, 2, 3)
+    assert not identifiability(np.mean(fishers, axis=0), 0.5)["unidentifiable"]
+
+
 @pytest.mark.slow
 def test_inverse_demo_synthesizes_tracks_and_fits_a_clip(tmp_path):
     """The demo's main job end to end: synth -> track -> fit, with the outputs of `facejax fit`

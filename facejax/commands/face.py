@@ -479,7 +479,9 @@ def cmd_demo(args) -> int:
         err = inv["errors_vs_truth"]
         console.print(
             f"inverse demo ({inv['frames']} frames, {inv['solver']}): activation RMSE vs the "
-            f"hidden truth {err.get('rmse_activation', float('nan')):.4f}, jaw RMSE "
+            f"hidden truth {err.get('rmse_activation', float('nan')):.4f} "
+            f"({err.get('rmse_activation_identifiable', float('nan')):.4f} where the features "
+            f"identify it), jaw RMSE "
             f"{err.get('jaw_rmse_rad', float('nan')):.4f} rad, mean residual "
             f"{inv['mean_residual_px']:.2f} px, {inv['seconds_per_frame']:.1f} s per frame "
             "(inverse/fit/resynthesis.mp4)")

@@ -244,11 +244,14 @@ def write_retarget(path: Path, level: int, full_u: np.ndarray, fps: float, size,
     write_video(path, frames, fps=fps)
 
 
-def fit_errors(full_u, truth, nframe, against: str = "activation") -> dict:
+def fit_errors(full_u, truth, nframe, against: str = "activation", std=None) -> dict:
     """Recovered-vs-true RMSE (all controls but gaze) against a synth clip's truth: the
     muscles' activations (what the tissue saw; per-frame fits recover these) or their
-    excitations (the controls; sequence fits recover these)."""
+    excitations (the controls; sequence fits recover these). With ``std`` (nframe, NFIT), the
+    fit's standard deviations, also over the frames and muscles where it is at most
+    :data:`~facejax.fit.uncertainty.STD_LIMIT` (the ones the features identify)."""
     from facejax.fit.observe import FIT_INDEX
+    from facejax.fit.uncertainty import STD_LIMIT
 
     if truth is None:
         return {}
@@ -259,11 +262,17 @@ def fit_errors(full_u, truth, nframe, against: str = "activation") -> dict:
         true[:, : act.shape[1]] = act[:n]
     d = full_u[:n, FIT_INDEX] - true[:, FIT_INDEX]
     dm = d[:, :35]
-    return {"rmse_activation": float(np.sqrt(np.mean(dm**2))),
-            "rmse_controls": float(np.sqrt(np.mean(d**2))),
-            "max_abs_error_activation": float(np.abs(dm).max()),
-            "jaw_rmse_rad": float(np.sqrt(np.mean(d[:, 35] ** 2))),
-            "against": against}
+    out = {"rmse_activation": float(np.sqrt(np.mean(dm**2))),
+           "rmse_controls": float(np.sqrt(np.mean(d**2))),
+           "max_abs_error_activation": float(np.abs(dm).max()),
+           "jaw_rmse_rad": float(np.sqrt(np.mean(d[:, 35] ** 2))),
+           "against": against}
+    if std is not None:
+        seen = np.asarray(std)[:n, :35] <= STD_LIMIT
+        out["rmse_activation_identifiable"] = (float(np.sqrt(np.mean(dm[seen] ** 2)))
+                                               if seen.any() else float("nan"))
+        out["identifiable_share"] = float(np.mean(seen))
+    return out
 
 
 def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
@@ -345,7 +354,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
         timings["sequence_s"] = seq.seconds
     t = time.perf_counter()
     std, fisher, sigma = frame_std(obs, fit, uv, conf)
-    ident = identifiability(fisher, float(np.median(sigma)))
+    ident = identifiability(fisher, sigma)
     timings["uncertainty_s"] = time.perf_counter() - t
     times = np.arange(n) / feats.fps
     frame_u = _scatter(fit.u, n)
@@ -392,7 +401,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
         "first_frame_s_including_compile": fit.compile_s,
         "feature_noise_px": float(np.median(sigma)),
         "unidentifiable": ident["unidentifiable"],
-        "errors_vs_truth": (fit_errors(frame_u, truth, n) if seq is None
+        "errors_vs_truth": (fit_errors(frame_u, truth, n, std=std) if seq is None
                             else fit_errors(full_u, truth, n, "excitation")),
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
     }
@@ -406,7 +415,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
             "errors_vs_truth_activation": fit_errors(_scatter(seq.activation, n), truth, n),
         }
         summary["frame_mode"] = {"mean_residual_px": float(np.mean(fit.residual_px)),
-                                 "errors_vs_truth": fit_errors(frame_u, truth, n),
+                                 "errors_vs_truth": fit_errors(frame_u, truth, n, std=std),
                                  "errors_vs_truth_excitation": fit_errors(frame_u, truth, n,
                                                                           "excitation")}
     write_json(folder / "summary.json", summary)
@@ -518,6 +527,8 @@ def cmd_fit(args) -> int:
            "converged")
     if err:
         msg += f"; activation RMSE vs truth {err['rmse_activation']:.4f}"
+        if "rmse_activation_identifiable" in err:
+            msg += f" ({err['rmse_activation_identifiable']:.4f} where identifiable)"
     console.print(msg)
     print(f"results: {out}")
     return 0
