@@ -164,7 +164,7 @@ sd = np.array([ident["std"][n] for n in FIT_CONTROLS])
 fig, ax = plt.subplots(figsize=(12, 4))
 colors = ["0.6" if n in ident["unidentifiable"] else "C0" for n in FIT_CONTROLS]
 ax.bar(np.arange(len(sd)), sd, color=colors)
-ax.axhline(0.2, color="C3", lw=1, ls="--", label="identifiable below σ = 0.2")
+ax.axhline(STD_LIMIT, color="C3", lw=1, ls="--", label=f"identifiable below σ = {STD_LIMIT}")
 ax.set_yscale("log")
 ax.set_xticks(np.arange(len(sd)))
 ax.set_xticklabels(FIT_CONTROLS, rotation=75, ha="right", fontsize=7)

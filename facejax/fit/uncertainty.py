@@ -58,7 +58,8 @@ def control_covariance(fisher: np.ndarray, sigma_px: float) -> np.ndarray:
     muscles (buccinator against risorius came out at σ 0.06 instead of 0.66)."""
     f = np.asarray(fisher, np.float64)
     d = np.diag(f)
-    # A control the features do not see at all gets the controls' typical scale instead.
+    # Floored, so that a control the features do not see at all (F_ii = 0) still scales: its
+    # σ then comes out huge.
     d = np.maximum(d, max(float(np.mean(d[:NFIT])), 1e-30) * 1e-12)
     s = 1.0 / np.sqrt(d)
     cov = np.linalg.inv(f * np.outer(s, s) + RIDGE * np.eye(len(f))) * np.outer(s, s)
@@ -102,7 +103,7 @@ def identifiability(fisher: np.ndarray, sigma_px: float | np.ndarray = 1.0,
     ``fisher``: (P, P) or, per frame, (nframe, P, P) per px² (:func:`frame_std`); ``sigma_px``
     the feature noise, one or per frame. Each frame is judged at its own solution, because the
     tissue's stiffening changes what the features see: buccinator and risorius are told apart
-    on the neutral face (σ 0.08) and not in a full grin (σ 0.65, ρ −0.95), which an average
+    on the neutral face (σ 0.08) and not in a full dimpler (σ 0.65, ρ −0.95), which an average
     of the frames' information hides. Returns ``{"std": {name: median σ_u over the frames},
     "unidentifiable": [names with σ_u > std_limit in at least half the frames],
     "frames_unidentifiable": {name: frames with σ_u > std_limit}, "confused_pairs": [[a, b,

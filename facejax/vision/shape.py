@@ -42,8 +42,8 @@ HUBER_PX = 2.0
 # mouth's pair snapshots, the shape fitted to the tracked points followed their errors, and the
 # 68 landmarks of the smile-to-surprise clip were tracked at 0.45 / 1.62 px (mean / p95; 0.37 /
 # 1.18 with the 96-mode basis); 144 modes gave 0.43 / 1.53, 128 0.39 / 1.33 and 96 0.39 / 1.38.
-# 96 lost the chin raiser with the jaw dropping (6133: activation RMSE 0.067 against 0.052
-# with 128; measured 2026-12-21 on the 18 tracked test clips, which 128 keeps under 0.06).
+# 96 lost the chin raiser with the jaw dropping (6133's activation RMSE over every muscle 0.064
+# against 0.049 with 128; 2026-12-21, the 18 tracked clips of tests/test_fit_accuracy.py).
 SHAPE_MODES = 128
 
 
