@@ -133,24 +133,37 @@ def _write_table(path: Path, header: list[str], times, rows) -> None:
 
 
 def _plot_activations(path: Path, times, full_u, full_std, dpi=130) -> None:
+    """The 8 most active controls, one panel each, with their ±2σ band cut to the control's
+    bounds; frames where σ exceeds the identifiability limit are shaded grey."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from facejax.controls import CONTROL_NAMES
+    from facejax.controls import CONTROL_NAMES, control_bounds
+    from facejax.fit.uncertainty import STD_LIMIT
 
+    lo, hi = control_bounds()
     top = np.argsort(-full_u.max(0))[:8]
-    fig, ax = plt.subplots(figsize=(9, 4.5))
-    for i in top:
-        line, = ax.plot(times, full_u[:, i], label=CONTROL_NAMES[i], lw=1.6)
-        ax.fill_between(times, full_u[:, i] - 2 * full_std[:, i],
-                        full_u[:, i] + 2 * full_std[:, i], color=line.get_color(), alpha=0.18)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("control (activation 0-1; jaw rad)")
-    ax.set_title("recovered controls (the 8 most active), bands ±2σ")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2, loc="upper left")
+    half = (times[1] - times[0]) / 2 if len(times) > 1 else 0.02
+    fig, axes = plt.subplots(2, 4, figsize=(11, 4.8), sharex=True)
+    for ax, i in zip(axes.ravel(), top, strict=False):
+        u, sd = full_u[:, i], full_std[:, i]
+        for t in times[sd > STD_LIMIT]:  # a grey span per frame the features do not pin down
+            ax.axvspan(t - half, t + half, color="0.88", lw=0)
+        ax.fill_between(times, np.maximum(u - 2 * sd, lo[i]), np.minimum(u + 2 * sd, hi[i]),
+                        color="C0", alpha=0.25, lw=0)
+        ax.plot(times, u, color="C0", lw=1.8)
+        ax.set_ylim(lo[i] - 0.05 * (hi[i] - lo[i]), hi[i] + 0.05 * (hi[i] - lo[i]))
+        ax.set_title(CONTROL_NAMES[i], fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[len(top):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)", fontsize=8)
+    fig.suptitle(f"recovered controls (the 8 most active; activation 0–1, jaw rad): band ±2σ "
+                 f"within the bounds, grey where σ > {STD_LIMIT} (not identifiable)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
