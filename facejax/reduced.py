@@ -287,6 +287,10 @@ def stationarity(model: FaceModel, rb: ReducedBasis, controls: Controls, q: jax.
 # ----------------------------------------------------------------------------- basis (host)
 
 
+# The lower-face action units of the lips, mouth corners and chin, and the jaw drop.
+MOUTH_AUS = ("AU10", "AU12", "AU13", "AU14", "AU15", "AU16", "AU17", "AU20", "AU23", "AU26")
+
+
 def _snapshot_controls(model: FaceModel) -> np.ndarray:
     """(nsnap, ncontrol) control vectors whose full equilibria span the basis."""
     from facejax.controls import CONTROL_NAMES, JAW_OPEN_MAX
@@ -333,10 +337,6 @@ def _snapshot_controls(model: FaceModel) -> np.ndarray:
         for a, b in itertools.combinations(MOUTH_AUS, 2):
             rows.append(au_controls({a: 1.0, b: 1.0}))
     return np.stack(rows)
-
-
-# The lower-face action units of the lips, mouth corners and chin, and the jaw drop.
-MOUTH_AUS = ("AU10", "AU12", "AU13", "AU14", "AU15", "AU16", "AU17", "AU20", "AU23", "AU26")
 
 
 def build_basis(model: FaceModel, max_rank: int = 160, rtol: float = 2e-4,

@@ -61,7 +61,6 @@ def _activation_rmse(u, truth, std):
     from facejax.controls import CONTROL_NAMES
     from facejax.fit.observe import FIT_INDEX
 
-    exc, act = truth
     u_full = np.zeros((len(u), len(CONTROL_NAMES)))
     u_full[:, FIT_INDEX] = u
     err = fit_errors(u_full, truth, len(u), std=std)
