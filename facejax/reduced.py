@@ -222,9 +222,20 @@ def positive_inverse(h: jax.Array, floor: float) -> jax.Array:
 
 
 def subspace_jacobian(model: FaceModel, rb: ReducedBasis, controls: Controls) -> jax.Array:
-    """(nfree, 3, r): ∂x/∂q, the basis carried with the bones (x is affine in q)."""
-    q = jnp.zeros(rb.rank, rb.origin.dtype)
-    return jax.jacfwd(lambda z: positions(model, rb, controls, z))(q)
+    """(nfree, 3, r): ∂x/∂q, the basis carried with the bones (x is affine in q): each node's
+    modes turned with the mandible by Rodrigues' formula (the lids' shift is a translation).
+
+    (``jax.jacfwd`` of :func:`positions` formed ``Φ I`` first: 0.5 GFLOP at r = 158 on level
+    0, 24 ms, a third of a reduced Hessian's time.)"""
+    _, axis = _hinge(model)
+    angle = controls.jaw * jnp.tile(model.mandible, model.nlayer)
+    c, s = jnp.cos(angle)[:, None, None], jnp.sin(angle)[:, None, None]
+    b = rb.basis
+    cross = jnp.stack([axis[1] * b[:, 2] - axis[2] * b[:, 1],
+                       axis[2] * b[:, 0] - axis[0] * b[:, 2],
+                       axis[0] * b[:, 1] - axis[1] * b[:, 0]], axis=1)
+    along = jnp.einsum("k,nkr->nr", axis, b)[:, None, :] * axis[None, :, None]
+    return b * c + cross * s + along * (1.0 - c)
 
 
 def reduced_hessian(model: FaceModel, rb: ReducedBasis, controls: Controls,

@@ -354,7 +354,8 @@ def _box_gauss_newton(obs, s: FitSettings, d: FrameData, u0, p0, lo, hi) -> _Gau
         done = (predicted <= s.tol * f) | (kkt <= 1e-2 * s.kkt_tol)
 
         def trial(t):
-            qt = solve(th + t * step, q, hinv)
+            # From the equilibrium's first-order prediction (one BFGS update fewer than from q).
+            qt = solve(th + t * step, q + t * (dq_du @ step[:n]).astype(q.dtype), hinv)
             return jnp.sum(res(th + t * step, qt) ** 2), qt
 
         def shrink(c2):
