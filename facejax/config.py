@@ -126,6 +126,7 @@ default)::
     max_iterations = 30         # LK iterations per level
     epsilon = 0.01              # LK convergence threshold, px
     fb_threshold_px = 2.0       # forward-backward error above which the flow fails, px
+    shading_px = 4.0            # templates match the frame less its blur this wide, px (0: off)
     min_confidence = 0.2        # a point below this confidence counts as lost
     reinit = true               # re-acquire lost points (else they stay at confidence 0)
     extra_points = 80           # skin points spread beyond the 68 landmarks and the muscles' own
@@ -755,6 +756,8 @@ class TrackingConfig(Section):
     epsilon: float = _f(0.01, "LK convergence threshold, px", POSITIVE)
     fb_threshold_px: float = _f(2.0, "forward-backward error above which the flow fails, px",
                                 POSITIVE)
+    shading_px: float = _f(4.0, "templates match the frame less its blur this wide, px (0: off)",
+                           NONNEGATIVE)
     min_confidence: float = _f(0.2, "a point below this confidence counts as lost", UNIT)
     reinit: bool = _f(True, "re-acquire lost points (else they stay at confidence 0)")
     extra_points: int = _f(80, "skin points spread beyond the 68 landmarks and the muscles' own",
@@ -770,8 +773,8 @@ class TrackingConfig(Section):
 
         return TrackerSettings(window=self.window_size, pyramid_levels=self.pyramid_levels,
                                lk_iterations=self.max_iterations, lk_epsilon=self.epsilon,
-                               fb_max=self.fb_threshold_px, lost_confidence=self.min_confidence,
-                               reinit=self.reinit)
+                               fb_max=self.fb_threshold_px, shading=self.shading_px,
+                               lost_confidence=self.min_confidence, reinit=self.reinit)
 
     def _check(self):
         if self.init == "facemark" and self.landmark_model is None:

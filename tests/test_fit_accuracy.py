@@ -64,6 +64,8 @@ def _activation_rmse(u, truth, std):
     u_full = np.zeros((len(u), len(CONTROL_NAMES)))
     u_full[:, FIT_INDEX] = u
     err = fit_errors(u_full, truth, len(u), std=std)
+    print(f"\nactivation RMSE {err['rmse_activation_identifiable']:.4f} over the identifiable "
+          f"{err['identifiable_share']:.0%}, {err['rmse_activation']:.4f} over every muscle")
     assert err["identifiable_share"] >= 0.6, err  # the score covers most of the clip
     return err["rmse_activation_identifiable"]
 
@@ -135,14 +137,22 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
     # the midline, 9 px above the outline, could not tell mentalis left from right and was
     # tracked at a quarter of its motion (5867 0.113, 5928 0.083).
     # With the identifiable frames x muscles scored (65-95 % of them) and the tracker's shape
-    # prior on the basis's 128 leading modes (2026-12-21, second session; over every muscle in
-    # brackets):
-    4177, 7019, 9029,  # 0.032, 0.030, 0.042 (0.037, 0.038, 0.041)
-    3301, 8443,  # 0.029, 0.026 (0.037, 0.047)
-    9651, 8325,  # 0.024, 0.026 (0.028, 0.049; drawn after the robust error was chosen)
-    5867, 5928, 6133,  # 0.035, 0.035, 0.052 (0.053, 0.042, 0.049; AU17, 6133 with AU26)
-    # 20012 0.036 (0.088, the mouth wide open), 20014 0.028 (0.087), 20052 0.036 (0.042),
-    # 20025 0.049 (0.051), 20009 0.013 (0.013), 20000 0.035 (0.113) and 20038 0.023 (0.105;
+    # prior on the basis's 128 leading modes (2026-12-21, second session), 4177 0.032, 7019 0.030,
+    # 9029 0.042, 3301 0.029, 8443 0.026, 9651 0.024, 8325 0.026, 5867 0.035, 5928 0.035,
+    # 6133 0.052; on a fresh machine later that day 5867 / 5928 gave 0.119 / 0.086 (the right
+    # mentalis point, beside the chin, tracked at 40 % of its motion: its template followed the
+    # shading toward the chin's outline). With the templates matched on the frame less its 4-px
+    # blur (`TrackerSettings.shading`; 5928 served to find the cause; the width was chosen
+    # among 3, 4, 5 and 8 px on six seeds drawn for it, 30002 / 30003 / 30007 with AU17 at
+    # 0.127 / 0.127 / 0.115 before, 0.031 / 0.036 / 0.041 with 4 px and 0.046 / 0.101 / 0.101
+    # with 8, and 30005 / 30010 / 30019 without, 0.023 / 0.024 / 0.036 before and 0.029 /
+    # 0.022 / 0.041 with 4 px; 2026-12-21, fourth session; over every muscle in brackets):
+    4177, 7019, 9029,  # 0.029, 0.044, 0.037 (0.029, 0.042, 0.034)
+    3301, 8443,  # 0.035, 0.019 (0.032, 0.040)
+    9651, 8325,  # 0.020, 0.022 (0.019, 0.044; drawn after the robust error was chosen)
+    5867, 5928, 6133,  # 0.039, 0.029, 0.047 (0.055, 0.043, 0.044; AU17, 6133 with AU26)
+    # 20012 0.028 (0.072, the mouth wide open), 20014 0.021 (0.088), 20052 0.022 (0.040),
+    # 20025 0.016 (0.019), 20009 0.010 (0.010), 20000 0.036 (0.124) and 20038 0.018 (0.105;
     # both AU14 against AU20)
     *_DRAWN_1221,
 ])

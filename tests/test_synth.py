@@ -362,17 +362,17 @@ def test_tracked_landmarks_vs_truth(synth):
     the jaw contour, mouth corners and inner lips, where template matches fail, are predicted
     by the face model's shape space fitted to the tracked points."""
     fig, tr, vis = _track(synth, "base")
-    for group in ("visible", "landmarks", "confident"):  # measured 0.24/0.89, 0.37/1.18, 0.17/0.63
+    for group in ("visible", "landmarks", "confident"):  # measured 0.26/0.81, 0.41/1.20, 0.17/0.59
         assert fig[group]["mean"] <= MEAN_PX and fig[group]["p95"] <= P95_PX, group
     assert fig["confident_share"] > 0.7
-    # Through MPEG-4 compression (lossy: 20 % slack; measured 0.40 / 1.31 px over every
-    # visible point, 0.48 / 1.51 px over the landmarks).
+    # Through MPEG-4 compression (lossy: 20 % slack; measured 0.40 / 1.30 px over every
+    # visible point, 0.54 / 1.63 px over the landmarks).
     mp4, _, _ = _track(synth, "base", "video.mp4")
     for group in ("visible", "landmarks"):
         assert mp4[group]["mean"] <= 1.2 * MEAN_PX and mp4[group]["p95"] <= 1.2 * P95_PX, group
     # Without the shape prior (neighbours and the rigid face predict failed points): the
     # confident points still meet the targets; the jaw contour and lips do not (measured
-    # 0.40 / 1.68 px over every visible point, 0.73 / 3.9 px over the landmarks).
+    # 0.41 / 2.10 px over every visible point, 0.81 / 4.1 px over the landmarks).
     rigid, _, _ = _track(synth, "base", shape_prior=False)
     assert rigid["confident"]["mean"] <= MEAN_PX and rigid["confident"]["p95"] <= P95_PX
     assert rigid["visible"]["p95"] <= 3 * P95_PX
@@ -416,7 +416,7 @@ def test_facejax_track_on_the_synth_folder(synth, tmp_path, capsys):
     print(f"\nfacejax track turn/video.mp4: confident mean {e[good].mean():.3f} p95 "
           f"{np.percentile(e[good], 95):.3f} px; visible mean {e[vis].mean():.3f} p95 "
           f"{np.percentile(e[vis], 95):.3f} px; pose max {np.nanmax(pose):.2f} deg")
-    # measured 0.489 / 1.38 px and 1.64 deg: the issue's targets, with 10 % slack on the
+    # measured 0.426 / 1.11 px and 1.74 deg: the issue's targets, with 10 % slack on the
     # pixel figures for the compressed video
     assert e[good].mean() <= 1.1 * MEAN_PX and np.percentile(e[good], 95) <= 1.1 * P95_PX
     assert np.nanmax(pose) <= POSE_DEG

@@ -285,6 +285,34 @@ def test_nonrigid_clip_with_image_noise(expr_clip):
     assert e[vis].mean() <= 2 * NOISY_MEAN_PX
 
 
+def test_shading_that_stays_while_weak_texture_moves():
+    """Skin texture of 1 gray level (std) sliding up 1 px per frame over a dark band that stays
+    where it is (the shading toward the chin's outline): templates matched on the frame less
+    its 4-px blur follow the texture; on the raw frame they lag toward the band."""
+    size = 160
+    rng = np.random.default_rng(0)
+    tex0 = cv2.GaussianBlur(rng.normal(0, 1, (2 * size, 2 * size)).astype(np.float32), (0, 0), 1)
+    tex0 /= tex0.std()
+    rows = np.arange(size, dtype=np.float32)[:, None] * np.ones((1, size), np.float32)
+    shade = 60 + 120 / (1 + np.exp((rows - 100) / 5))
+    frames, moved = [], np.array([[0.0, -k] for k in range(6)])
+    for d in moved:
+        M = np.float32([[1, 0, d[0] - size / 2], [0, 1, d[1] - size / 2]])
+        tex = cv2.warpAffine(tex0, M, (size, size), flags=cv2.INTER_CUBIC)
+        img = np.clip(shade * (1 + tex / 100) + tex, 0, 255).astype(np.uint8)
+        frames.append(np.repeat(img[..., None], 3, 2))
+    gx, gy = np.meshgrid(np.arange(50, 111, 12.0), np.arange(70, 95, 6.0))
+    uv = np.stack([gx.ravel(), gy.ravel()], 1)
+    n = len(uv)
+    ps = T.PointSet(np.arange(n) + 68, uv, np.ones(n), -np.ones(n, int), "test")
+    err = {}
+    for shading in (0.0, T.TrackerSettings().shading):
+        tr = T.track_frames(frames, ps, None, T.TrackerSettings(shading=shading))
+        err[shading] = np.linalg.norm(tr.uv - (uv[None] + moved[:, None]), axis=2).mean()
+    raw, flat = err.values()  # measured 0.10 and 0.04 px
+    assert flat <= 0.5 * raw and flat < 0.06, err
+
+
 def test_init_from_camera_refines_a_wrong_frame0_pose(yaw_clip):
     # Frame 10 is turned ~13°; start from the identity pose and let the render match find it.
     k = 10
@@ -316,10 +344,13 @@ def test_partial_occlusion_is_low_confidence_not_lost(yaw_clip):
 
     tr, ref = run(frames), run(clean)
     right = yaw_clip.uv[0, :, 0] > 270
-    left = yaw_clip.uv[0, :, 0] < 230
+    # Visible in the last frame and clear of the dark edge at u = 256 by a template's half
+    # window and the reach of the shading blur the refinement subtracts (10 + 3 x 4 px).
+    s = T.TrackerSettings()
+    left = yaw_clip.uv[len(clean) - 1, :, 0] < 256 - s.window // 2 - 3 * s.shading
     assert tr.confidence[-1, right].mean() < 0.1  # hidden: carried, not trusted
     # The visible half keeps its confidence (what the clean clip gives it).
-    assert tr.confidence[-1, left].mean() > ref.confidence[-1, left].mean() - 0.15
+    assert tr.confidence[-1, left].mean() > ref.confidence[-1, left].mean() - 0.05
     assert np.all(np.isfinite(tr.uv))
 
 
@@ -447,6 +478,17 @@ def test_bad_landmark_files(tmp_path, content, match):
     p.write_text(content)
     with pytest.raises(FacejaxError, match=r"lm\.csv: " + match):
         io.read_landmarks_2d(p)
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"window": 20}, r"window must be odd"),
+    ({"shading": -1.0}, r"shading must be >= 0 px"),
+    ({"shading": float("nan")}, r"shading must be >= 0 px"),
+    ({"ncc_low": 0.9, "ncc_high": 0.8}, r"ncc_low < ncc_high"),
+])
+def test_bad_tracker_settings(kw, match):
+    with pytest.raises(FacejaxError, match=match):
+        T.TrackerSettings(**kw)
 
 
 def test_bad_landmark_json_and_missing_files(tmp_path):

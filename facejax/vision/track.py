@@ -85,6 +85,10 @@ class TrackerSettings:
         samples than pixels keep large windows cheap (frames are pre-smoothed).
       sigma: Gaussian weight of the template window, pixels (None: window / 4).
       smooth: Gaussian pre-smoothing of every frame for refinement, pixels (0: none).
+      shading: the refinement matches each frame less its Gaussian blur of this width, pixels
+        (0: none): the slow shading of a curved surface (the chin toward its outline) stays
+        with the geometry as the skin slides over it, and with it in the templates the weakly
+        textured skin points followed the shading instead of the skin.
       flow_window, pyramid_levels: frame-to-frame pyramidal LK window (pixels) and levels.
       lk_iterations, lk_epsilon: the pyramidal LK's stopping rule per level (iterations, and
         the update size in pixels).
@@ -121,6 +125,7 @@ class TrackerSettings:
     samples: int | None = 13
     sigma: float | None = None
     smooth: float = 0.8
+    shading: float = 4.0
     flow_window: int = 21
     pyramid_levels: int = 3
     lk_iterations: int = 30
@@ -155,6 +160,8 @@ class TrackerSettings:
             if value is not None and (value < 5 or value % 2 == 0 or hi is not None and value > hi):
                 limit = " and <= window" if hi is not None else ""
                 raise FacejaxError(f"tracker {name} must be odd and >= 5{limit}, got {value}")
+        if not self.shading >= 0:
+            raise FacejaxError(f"tracker shading must be >= 0 px (0: off), got {self.shading}")
         if self.lk_iterations < 1 or not self.lk_epsilon > 0:
             raise FacejaxError(f"need lk_iterations >= 1 and lk_epsilon > 0, got "
                                f"{self.lk_iterations} and {self.lk_epsilon}")
@@ -397,9 +404,12 @@ def to_gray(frame) -> np.ndarray:
     raise FacejaxError(f"frames must be (H, W, 3) RGB or (H, W) gray, got {f.shape}")
 
 
-def _smooth(gray: np.ndarray, sigma: float) -> np.ndarray:
+def _smooth(gray: np.ndarray, sigma: float, shading: float = 0.0) -> np.ndarray:
+    """``gray`` smoothed by a Gaussian of ``sigma`` px, less its blur at ``shading`` px
+    (0: none), which removes the slow shading so that templates match the skin's texture."""
     g = gray.astype(F32)
-    return cv2.GaussianBlur(g, (0, 0), sigma) if sigma > 0 else g
+    out = cv2.GaussianBlur(g, (0, 0), sigma) if sigma > 0 else g
+    return out - cv2.GaussianBlur(g, (0, 0), shading) if shading > 0 else out
 
 
 def _gradients(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1111,7 +1121,7 @@ class Tracker:
         n = points.npoint
         uv = np.asarray(points.uv, dtype=np.float64).copy()
         uv = np.where(np.isfinite(uv), uv, 0.0)
-        img = _smooth(g8, s.smooth)
+        img = _smooth(g8, s.smooth, s.shading)
         masks = points.masks
         self.tmpl = make_templates(img, uv, s.window, s.weight_sigma, masks, s.samples)
         self.texture_factor = texture_factor(self.tmpl, s.noise_level, s.precision)
@@ -1261,7 +1271,7 @@ class Tracker:
         q = np.where(good[:, None], q, pred)
         q = np.where(np.isfinite(q), q, prev_uv)
         # Refinement against the first-frame templates.
-        img = _smooth(g8, s.smooth)
+        img = _smooth(g8, s.smooth, s.shading)
         grads = _gradients(img)
         A0 = self.A.copy()
         c, A, ncc, ok, cov = refine_affine(img, grads, self.tmpl, q, A0, s.iterations,
