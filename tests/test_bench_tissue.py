@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 SCRIPT = os.path.join(os.path.dirname(__file__), "..", "experiments", "bench", "bench_tissue.py")
 
 KEYS = [
@@ -20,6 +22,7 @@ KEYS = [
 ]
 
 
+@pytest.mark.slow  # a benchmark run (1000-step gradients, the numpy baseline): ~80 s on 2 cores
 def test_bench_tissue_quick(tmp_path):
     out = tmp_path / "bench.json"
     r = subprocess.run([sys.executable, SCRIPT, "--quick", "--level", "0", "--json", str(out)],

@@ -78,6 +78,7 @@ def test_reduced_equilibrium_gradient_matches_finite_differences(patch_model):
     assert float(jax.jvp(objective, (s0,), (1.0,))[1]) == pytest.approx(float(fd), rel=1e-3)
 
 
+@pytest.mark.slow  # a solver-speed property with 200-step tight solves: about a minute on 2 cores
 def test_tangent_stiffness_speeds_up_a_warm_started_solve(patch_model):
     rb, _ = _patch_basis(patch_model)
     tight = R.ReducedSolver(newton_steps=200, tol=1e-13)
