@@ -34,6 +34,22 @@ def _shared_compilation_cache() -> str:
 
 jax.config.update("jax_compilation_cache_dir", _shared_compilation_cache())
 
+# The test files by their time on 2 cores, longest first (measured 2026-12-21: test_tissue.py
+# ~290 s down to test_cli_face.py ~35 s; the rest take seconds). pytest-xdist hands each worker
+# whole files in collection order (``--no-loadscope-reorder`` in pyproject.toml; its default
+# order, by test count, started the long files last and left one worker alone on them for
+# ~5 minutes), so longest-first keeps both workers busy to the end.
+LONGEST_FIRST = ("test_tissue.py", "test_fit.py", "test_muscles.py", "test_synth.py",
+                 "test_reduced_dynamics.py", "test_stiffness.py", "test_neck_inverse.py",
+                 "test_transducer.py", "test_fit_accuracy.py", "test_neck.py",
+                 "test_notebooks.py", "test_track.py", "test_parallel.py", "test_run.py",
+                 "test_cli_face.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files stay whole
+
 SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "reference")
 
 
