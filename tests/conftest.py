@@ -37,8 +37,8 @@ jax.config.update("jax_compilation_cache_dir", _shared_compilation_cache())
 # The test files by their time on 2 cores, longest first (measured 2026-12-21: test_tissue.py
 # ~290 s down to test_cli_face.py ~35 s; the rest take seconds). pytest-xdist hands each worker
 # whole files in collection order (``--no-loadscope-reorder`` in pyproject.toml; its default
-# order, by test count, started the long files last and left one worker alone on them for
-# ~5 minutes), so longest-first keeps both workers busy to the end.
+# order is by test count, which starts some long files late), so longest-first keeps both
+# workers busy to the end (a clean clone: 15:58 against 16:33 in the same hour).
 LONGEST_FIRST = ("test_tissue.py", "test_fit.py", "test_muscles.py", "test_synth.py",
                  "test_reduced_dynamics.py", "test_stiffness.py", "test_neck_inverse.py",
                  "test_transducer.py", "test_fit_accuracy.py", "test_neck.py",
