@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import REVERSE_THROUGH_SOLVES
 from jax.test_util import check_grads
 
 from facejax.controls import CONTROL_NAMES, face_controls
@@ -216,10 +217,8 @@ def test_landmark_gradients_wrt_activations_pass_check_grads(model, neutral, fac
                          solver=tight)
         return st.x[ib] * 1e3
 
-    # Reverse mode linearises through the equilibrium's JVP rule and transposes its solve, so
-    # it checks both against finite differences (a forward check compiled a third program).
     check_grads(landmarks, (jnp.asarray([0.3, 0.2]), jnp.asarray(0.05)), order=1,
-                modes=("rev",), rtol=2e-4, eps=1e-4)
+                modes=REVERSE_THROUGH_SOLVES, rtol=2e-4, eps=1e-4)
 
 
 def test_excitation_gradient_is_finite_through_activation_dynamics(model, neutral):

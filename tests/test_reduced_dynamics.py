@@ -4,6 +4,7 @@ its rest state and static limit, and its gradients."""
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import REVERSE_THROUGH_SOLVES
 from jax.test_util import check_grads
 from test_fit import _load, _patch_basis
 
@@ -81,9 +82,7 @@ def test_reduced_rollout_gradient_matches_finite_differences(patch_model):
         traj = simulate(patch_model, start, constant_controls(c, 3), integ)[1]
         return jnp.sum(w * traj.x[-1])
 
-    # Reverse mode linearises through the step's JVP rule and transposes its linear solve, so
-    # it checks both against finite differences (a forward check compiled a third program).
-    check_grads(objective, (1.5,), order=1, modes=("rev",), eps=1e-4, rtol=1e-4)
+    check_grads(objective, (1.5,), order=1, modes=REVERSE_THROUGH_SOLVES, eps=1e-4, rtol=1e-4)
 
 
 def test_reduced_step_turns_its_modes_with_the_jaw():

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import REVERSE_THROUGH_SOLVES
 from jax.test_util import check_grads
 
 from facejax.errors import FacejaxError
@@ -33,10 +34,6 @@ from facejax.tissue import forces as tf
 from facejax.tissue.lattice import PRISM_TETS, build_lattice
 
 GRAD_RTOL = 1e-4  # finite differences in float64 through iterative solves
-# Through the implicit solves, reverse mode alone: it linearises through the custom JVP rule
-# and transposes its linear solve, so it checks both against finite differences (the forward
-# check compiled a third program of the tight solve, ~30 % of these tests' time).
-REV = ("rev",)
 TIGHT = EquilibriumSolver(newton_steps=40, tol=1e-13, cg_rtol=1e-11, cg_max_steps=4000)
 
 
@@ -365,7 +362,7 @@ def test_check_grads_implicit_step(model):
         s = integ.step(mm, FaceState.rest(mm), Controls.zeros(mm).replace(external=ext))
         return s.x[:4] * 1e3
 
-    check_grads(f, (ext, jnp.ones(m.spring_rest.shape)), order=1, modes=REV,
+    check_grads(f, (ext, jnp.ones(m.spring_rest.shape)), order=1, modes=REVERSE_THROUGH_SOLVES,
                 rtol=GRAD_RTOL, eps=1e-6)
 
 
@@ -379,7 +376,7 @@ def test_check_grads_through_equilibrium(model):
         s = equilibrium(mm, Controls.zeros(mm).replace(external=ext, jaw=jaw), solver=TIGHT)
         return s.x[:4] * 1e3
 
-    check_grads(f, (ext, jnp.ones(3), jnp.asarray(0.01)), order=1, modes=REV,
+    check_grads(f, (ext, jnp.ones(3), jnp.asarray(0.01)), order=1, modes=REVERSE_THROUGH_SOLVES,
                 rtol=GRAD_RTOL, eps=1e-6)
 
 
