@@ -103,10 +103,11 @@ print(f"{nframe} frames, {feats.uv.shape[1]} feature points")
 # ## Recovery accuracy and uncertainty
 #
 # Each frame starts from the previous frame's answer (controls, equilibrium and its
-# linearization). The standard deviations come from the Gauss–Newton Hessian at each solution
-# with the residual's own noise level, floored at 0.3 px (a noise-free fit still reports the
-# spread one tracking-noise level would give). The bands are the spread that feature noise
-# alone causes; they do not include the fit's model error: the fit solves the reduced static
+# linearization). The standard deviations come from the Gauss–Newton Hessian of the fit's
+# cost at each solution (the features and the priors), with the residual's own noise level,
+# floored at 0.3 px (a noise-free fit still reports the spread one tracking-noise level would
+# give), restricted to the bounds. The bands are the spread that feature noise causes given
+# the priors; they do not include the fit's model error: the fit solves the reduced static
 # equilibrium (0.4–1.7 mm from the full model on the tracked points), while the clip comes from
 # the full model's dynamics. Muscles whose pulls look alike in 2D (the medial and lateral
 # frontalis, say) then trade activation between them.
@@ -114,10 +115,10 @@ print(f"{nframe} frames, {feats.uv.shape[1]} feature points")
 # %%
 _, obs = observer_for(feats.face, feats.camera, feats.vertices)
 fit = fit_frames(obs, feats.uv, feats.confidence, feats.head_pose, FitSettings())
-std, fisher, sigma = frame_std(obs, fit, feats.uv, feats.confidence)
-ident = identifiability(fisher, sigma)
+unc = frame_std(obs, fit, feats.uv, feats.confidence)
+ident = identifiability(unc.fisher, unc.sigma)
 nm = truth_act.shape[1]
-keep = std[:, :nm] <= STD_LIMIT  # (frame, muscle): where the features identify it
+keep = unc.feature_std[:, :nm] <= STD_LIMIT  # (frame, muscle): where the features identify it
 
 
 def activation_rmse(u):
@@ -137,8 +138,9 @@ fig, axes = plt.subplots(2, 3, figsize=(11, 5.5), sharex=True, sharey=True)
 for ax, i in zip(axes.ravel(), shown, strict=True):
     ax.plot(times, truth_act[:, i], "k--", lw=1.5, label="truth")
     ax.plot(times, fit.u[:, i], color="C0", lw=2, label="fitted")
-    ax.fill_between(times, fit.u[:, i] - 2 * std[:, i], fit.u[:, i] + 2 * std[:, i],
-                    color="C0", alpha=0.25, label="±2σ")
+    ax.fill_between(times, np.maximum(fit.u[:, i] - 2 * unc.std[:, i], 0.0),
+                    np.minimum(fit.u[:, i] + 2 * unc.std[:, i], 1.0), color="C0", alpha=0.25,
+                    label="±2σ")
     ax.set_title(FIT_CONTROLS[i], fontsize=10)
     ax.set_ylim(-0.1, 1.1)
     ax.grid(alpha=0.3)

@@ -295,6 +295,96 @@ def test_identifiability_judges_each_frame_at_its_own_solution():
     assert not identifiability(np.mean(fishers, axis=0), 0.5)["unidentifiable"]
 
 
+def test_bounded_std_is_the_truncated_normals_spread():
+    """Against closed forms (well inside, the half-normal at a bound, the uniform of a box
+    much narrower than the spread) and a quadrature of the truncated density."""
+    from facejax.fit.uncertainty import bounded_std
+
+    assert bounded_std(0.5, 0.01, 0.0, 1.0) == pytest.approx(0.01, rel=1e-9)
+    assert bounded_std(0.0, 0.05, 0.0, 1.0) == pytest.approx(0.05 * np.sqrt(1 - 2 / np.pi),
+                                                             rel=1e-9)
+    assert bounded_std(0.0, 1e9, 0.0, 0.5) == pytest.approx(0.5 / np.sqrt(12), rel=1e-4)
+    x = np.linspace(0.0, 1.0, 200001)
+    p = np.exp(-0.5 * ((x - 0.1) / 0.2) ** 2)
+    mean = np.trapezoid(x * p, x) / np.trapezoid(p, x)
+    exact = np.sqrt(np.trapezoid((x - mean) ** 2 * p, x) / np.trapezoid(p, x))
+    assert bounded_std(0.1, 0.2, 0.0, 1.0) == pytest.approx(exact, rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def jaw_observer():
+    from conftest import _jaw_patch_observer
+
+    return _jaw_patch_observer()
+
+
+def test_reported_std_is_the_posterior_of_the_fits_cost(jaw_observer):
+    """The standard deviations a fit reports come from the Gauss–Newton Hessian of the cost it
+    minimises: it must equal the total confidence times JᵀJ of the fit's own residual vector
+    (robust weights and priors included), differentiated through the implicit equilibrium. A
+    control the features do not see (the patch has no muscles or lids) is unidentifiable by
+    the features' σ, and reports the spread its priors alone give it at its bound."""
+    from facejax.fit.frame import (
+        SPARSITY_EPS,
+        FitSettings,
+        FrameData,
+        FrameFit,
+        residual_at,
+        symmetric_pairs,
+    )
+    from facejax.fit.observe import NFIT, equilibrium_q, fit_bounds, observe
+    from facejax.fit.uncertainty import (
+        STD_LIMIT,
+        feature_jacobian,
+        frame_std,
+        objective_information,
+    )
+
+    obs = jaw_observer
+    # A strong temporal prior keeps the unseen controls' spread well inside their box.
+    s = FitSettings(robust_px=0.5, symmetry_weight=1e-2, temporal_weight=200.0)
+    u = np.zeros((2, NFIT))
+    u[:, 35] = [0.04, 0.09]
+    pose = np.tile([0.02, -0.03, 0.01, 0.001, -0.002, 0.0], (2, 1))
+    seen = [eqx.filter_jit(observe)(obs, jnp.asarray(a), jnp.asarray(p))
+            for a, p in zip(u, pose, strict=True)]
+    qs = [q for _, q in seen]
+    rng = np.random.default_rng(3)
+    uv = np.stack([np.asarray(f) for f, _ in seen]) + rng.normal(0, 0.05, (2, 25, 2))
+    uv[:, :3] += 3.0  # outliers, which the robust weights discount
+    conf = rng.uniform(0.5, 1.0, (2, 25))
+    fit = FrameFit(u=u, pose=pose, q=np.stack(qs), residual_px=np.zeros(2),
+                   converged=np.ones(2, bool), iterations=np.ones(2, int), seconds=np.zeros(2))
+    unc = frame_std(obs, fit, uv, conf, s)
+
+    k = 1  # its temporal prior is frame 0's answer
+    d = FrameData(jnp.asarray(uv[k]), jnp.asarray(conf[k]), jnp.asarray(u[0]), jnp.zeros(6),
+                  qs[k])
+
+    def residual(theta):
+        q = equilibrium_q(obs, theta[:NFIT], qs[k])
+        return residual_at(obs, s, theta[:NFIT], theta[NFIT:], q, d, linear=True)
+
+    jac = np.asarray(jax.jit(jax.jacfwd(residual))(jnp.concatenate([jnp.asarray(u[k]),
+                                                                   jnp.asarray(pose[k])])))
+    jf, uv_fit = feature_jacobian(obs, jnp.asarray(u[k]), jnp.asarray(pose[k]), qs[k])
+    a = objective_information(s, jf, uv_fit, uv[k], conf[k], u[k], u[0])
+    np.testing.assert_allclose(a, conf[k].sum() * jac.T @ jac, rtol=1e-6,
+                               atol=1e-9 * np.abs(a).max())
+
+    unseen = np.flatnonzero(np.all(np.asarray(jf)[..., :NFIT] == 0, axis=(0, 1)))
+    assert 35 not in unseen and len(unseen) >= 35
+    assert np.all(unc.feature_std[k, unseen] > STD_LIMIT)
+    lo, hi = fit_bounds()
+    prior = s.l2_weight + s.sparsity_weight / SPARSITY_EPS + s.temporal_weight
+    # (A left/right pair shares the symmetry prior, which ties their difference.)
+    single = np.setdiff1d(unseen, symmetric_pairs())
+    assert len(single)
+    expect = np.sqrt(1 - 2 / np.pi) * unc.sigma[k] / np.sqrt(conf[k].sum() * prior)
+    np.testing.assert_allclose(unc.std[k, single], expect, rtol=1e-4)
+    assert np.all(unc.std[k] <= (hi - lo) / np.sqrt(12) + 1e-9)
+
+
 @pytest.mark.slow
 def test_inverse_demo_synthesizes_tracks_and_fits_a_clip(tmp_path):
     """The demo's main job end to end: synth -> track -> fit, with the outputs of `facejax fit`
@@ -457,15 +547,13 @@ def test_reweighted_robust_residual_has_the_robust_costs_gradient(patch_model):
                                atol=1e-12 * float(jnp.max(jnp.abs(grad))))
 
 
-def test_cold_start_fits_each_frame_as_if_alone():
+def test_cold_start_fits_each_frame_as_if_alone(jaw_observer):
     """``warm_start = false``: with no temporal prior, each frame of a clip is fitted exactly
     as it would be on its own (from neutral, the given pose), not from its predecessor."""
-    from conftest import _jaw_patch_observer
-
     from facejax.fit.frame import FitSettings, fit_frames
     from facejax.fit.observe import NFIT, observe
 
-    obs = _jaw_patch_observer()
+    obs = jaw_observer
     truth = np.zeros((2, NFIT))
     truth[:, 35] = [0.02, 0.08]  # the patch's lower half hangs on the jaw
     pose = np.zeros((2, 6))

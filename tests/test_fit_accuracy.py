@@ -47,10 +47,10 @@ def _fit(features, settings=None):
     b, obs = observer_for(features.face, features.camera, features.vertices)
     if features.window_sigma_px:  # tracked points: the tracker's window averages
         obs = with_window(obs, b.face.faces, features.head_pose[0], features.window_sigma_px)
-    fit = fit_frames(obs, features.uv, features.confidence, features.head_pose,
-                     settings or FitSettings())
-    std, fisher, sigma = frame_std(obs, fit, features.uv, features.confidence)
-    return obs, fit, identifiability(fisher, sigma), std
+    settings = settings or FitSettings()
+    fit = fit_frames(obs, features.uv, features.confidence, features.head_pose, settings)
+    unc = frame_std(obs, fit, features.uv, features.confidence, settings)
+    return obs, fit, identifiability(unc.fisher, unc.sigma), unc.feature_std
 
 
 def _activation_rmse(u, truth, std):

@@ -7,12 +7,13 @@ one), a ``facejax track`` results folder, or its ``features.csv``. Writes:
 
   activations.csv      frame,time,<controls> (the header of `facejax simulate`; gaze is not
                        observable from skin features and is written as 0)
-  activations_std.csv  frame,time,<controls>: Gauss–Newton standard deviations
+  activations_std.csv  frame,time,<controls>: standard deviations from the Gauss–Newton
+                       Hessian of the fit's cost (features and priors), within the bounds
   aus.csv              frame,time,AU1,...: FACS intensities (non-negative least squares)
   head_pose.csv        frame,rx,ry,rz,tx,ty,tz: the fitted head pose
   summary.json         per-frame residual (px), convergence flag, iterations, time per frame,
                        totals; recovered-vs-true errors when the input is a synth clip
-  identifiability.json which controls the features cannot pin down or tell apart
+  identifiability.json which controls the features alone cannot pin down or tell apart
   activations.png      activation curves with ±2σ bands (the most active controls)
   residuals.png        reprojection residual and solver iterations per frame
   resynthesis.mp4      input | resynthesized face | input with tracked (red) and fitted (green)
@@ -132,9 +133,10 @@ def _write_table(path: Path, header: list[str], times, rows) -> None:
             fh.write(f"{k},{t:.6f}," + ",".join(f"{x:.6g}" for x in r) + "\n")
 
 
-def _plot_activations(path: Path, times, full_u, full_std, dpi=130) -> None:
-    """The 8 most active controls, one panel each, with their ±2σ band cut to the control's
-    bounds; frames where σ exceeds the identifiability limit are shaded grey."""
+def _plot_activations(path: Path, times, full_u, full_std, full_feature_std, dpi=130) -> None:
+    """The 8 most active controls, one panel each, with their ±2σ band (``full_std``) cut to
+    the control's bounds; frames where the features' σ alone (``full_feature_std``) exceeds
+    the identifiability limit are shaded grey."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -149,7 +151,8 @@ def _plot_activations(path: Path, times, full_u, full_std, dpi=130) -> None:
     fig, axes = plt.subplots(2, 4, figsize=(11, 4.8), sharex=True)
     for ax, i in zip(axes.ravel(), top, strict=False):
         u, sd = full_u[:, i], full_std[:, i]
-        for t in times[sd > STD_LIMIT]:  # a grey span per frame the features do not pin down
+        # A grey span per frame the features do not pin down.
+        for t in times[full_feature_std[:, i] > STD_LIMIT]:
             ax.axvspan(t - half, t + half, color="0.88", lw=0)
         ax.fill_between(times, np.maximum(u - 2 * sd, lo[i]), np.minimum(u + 2 * sd, hi[i]),
                         color="C0", alpha=0.25, lw=0)
@@ -163,7 +166,8 @@ def _plot_activations(path: Path, times, full_u, full_std, dpi=130) -> None:
     for ax in axes[-1]:
         ax.set_xlabel("time (s)", fontsize=8)
     fig.suptitle(f"recovered controls (the 8 most active; activation 0–1, jaw rad): band ±2σ "
-                 f"within the bounds, grey where σ > {STD_LIMIT} (not identifiable)", fontsize=9)
+                 f"within the bounds, grey where the features' σ > {STD_LIMIT} (not "
+                 "identifiable)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
@@ -366,14 +370,16 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
         prog.update(task, total=1, completed=1)
         timings["sequence_s"] = seq.seconds
     t = time.perf_counter()
-    std, fisher, sigma = frame_std(obs, fit, uv, conf)
-    ident = identifiability(fisher, sigma)
+    unc = frame_std(obs, fit, uv, conf, settings)
+    ident = identifiability(unc.fisher, unc.sigma)
+    seen_std = unc.feature_std  # the features' σ alone judges which controls they identify
     timings["uncertainty_s"] = time.perf_counter() - t
     times = np.arange(n) / feats.fps
     frame_u = _scatter(fit.u, n)
     full_u = frame_u if seq is None else _scatter(seq.excitation, n)
-    full_std = np.zeros_like(full_u)
-    full_std[:, FIT_INDEX] = std
+    full_std, full_feature_std = np.zeros_like(full_u), np.zeros_like(full_u)
+    full_std[:, FIT_INDEX] = unc.std
+    full_feature_std[:, FIT_INDEX] = unc.feature_std
     _write_table(folder / "activations.csv", list(CONTROL_NAMES), times, full_u)
     _write_table(folder / "activations_std.csv", list(CONTROL_NAMES), times, full_std)
     au_names, aus = au_intensities(fit.u)
@@ -382,7 +388,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
 
     write_head_pose_csv(folder / "head_pose.csv", fit.pose)
     write_json(folder / "identifiability.json", ident)
-    _plot_activations(folder / "activations.png", times, full_u, full_std)
+    _plot_activations(folder / "activations.png", times, full_u, full_std, full_feature_std)
     _plot_residuals(folder / "residuals.png", times, fit)
     frames = _input_frames(video, n, feats.width, feats.height)
     t = time.perf_counter()
@@ -412,9 +418,9 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
         "iterations": [int(i) for i in fit.iterations],
         "seconds_per_frame": fit.seconds_per_frame,
         "first_frame_s_including_compile": fit.compile_s,
-        "feature_noise_px": float(np.median(sigma)),
+        "feature_noise_px": float(np.median(unc.sigma)),
         "unidentifiable": ident["unidentifiable"],
-        "errors_vs_truth": (fit_errors(frame_u, truth, n, std=std) if seq is None
+        "errors_vs_truth": (fit_errors(frame_u, truth, n, std=seen_std) if seq is None
                             else fit_errors(full_u, truth, n, "excitation")),
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
     }
@@ -428,7 +434,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
             "errors_vs_truth_activation": fit_errors(_scatter(seq.activation, n), truth, n),
         }
         summary["frame_mode"] = {"mean_residual_px": float(np.mean(fit.residual_px)),
-                                 "errors_vs_truth": fit_errors(frame_u, truth, n, std=std),
+                                 "errors_vs_truth": fit_errors(frame_u, truth, n, std=seen_std),
                                  "errors_vs_truth_excitation": fit_errors(frame_u, truth, n,
                                                                           "excitation")}
     write_json(folder / "summary.json", summary)

@@ -174,17 +174,24 @@ def activation_prior(s: FitSettings, u) -> list[jax.Array]:
             jnp.sqrt(s.sparsity_weight) * u / (u * u + SPARSITY_EPS**2) ** 0.25]
 
 
+def prior_residual(s: FitSettings, u, u_prev) -> jax.Array:
+    """The residuals of the priors on controls ``u`` (NFIT,): L2, sparsity, the left/right
+    symmetry and the temporal smoothness towards the previous frame's ``u_prev`` (NFIT,)."""
+    pairs = symmetric_pairs()
+    parts = activation_prior(s, u)
+    if s.symmetry_weight > 0:
+        parts.append(jnp.sqrt(s.symmetry_weight) * (u[pairs[:, 0]] - u[pairs[:, 1]]))
+    if s.temporal_weight > 0:
+        parts.append(jnp.sqrt(s.temporal_weight) * (u - u_prev))
+    return jnp.concatenate(parts)
+
+
 def residual_at(obs: Observer, s: FitSettings, u, pose, q, d: FrameData,
                 linear: bool = False) -> jax.Array:
     """:func:`residual_vector` with the face at reduced coordinates ``q`` (no solve);
     ``linear``: the robust error in its reweighted form (see :func:`data_residual`)."""
-    pairs = symmetric_pairs()
     parts = [data_residual(obs, u, pose, q, d.target, d.weight, s.robust_px, linear),
-             *activation_prior(s, u)]
-    if s.symmetry_weight > 0:
-        parts.append(jnp.sqrt(s.symmetry_weight) * (u[pairs[:, 0]] - u[pairs[:, 1]]))
-    if s.temporal_weight > 0:
-        parts.append(jnp.sqrt(s.temporal_weight) * (u - d.u_prev))
+             prior_residual(s, u, d.u_prev)]
     # In the controls' precision (a float64 camera or x64 constants must not promote it).
     return jnp.concatenate(parts).astype(u.dtype)
 

@@ -11,19 +11,38 @@ the control block of the inverse). σ is estimated from the fit's own residual,
 reports the spread one tracking noise level would give. A tiny ridge, relative to each
 parameter's own information, keeps F invertible where the features cannot see a control at
 all; such a control's standard deviation is then large, and :func:`identifiability` names it.
+
+That is what the features alone say, and it is what judges identifiability. The standard
+deviation a fit reports (``activations_std.csv``) is that of the posterior of the objective it
+minimised: the Gauss–Newton Hessian of the whole cost at the solution — the features with
+their robust (pseudo-Huber) weights, plus the priors (L2, sparsity, symmetry, temporal
+smoothness given the previous frame) — in the same σ units,
+
+    A = Σ_i c_i ρ'_i J_iᵀ J_i + W J_Rᵀ J_R,     W = Σ_i c_i,
+
+since the cost is C = Σ c_i ρ_i / W + ‖r_R‖² (``J_R`` the priors' residual Jacobian), so
+−log p = W C / (2σ²). Its Gaussian N(û, σ² A⁻¹) is then restricted to the bounds, control by
+control: a control at 0 reports the half-normal's 0.60 σ, one the features cannot see at all
+the box's own spread ((hi − lo)/√12, 0.29 for an activation) instead of a huge number. The
+restriction is centred on the solution û, not on the unconstrained minimiser beyond an active
+bound, so at a bound it is an upper bound on the truncated posterior's spread.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from facejax.fit.frame import FitSettings, prior_residual
 from facejax.fit.observe import (
     FIT_CONTROLS,
     NFIT,
     Observer,
+    fit_bounds,
     linearization,
     points_3d,
     project_points,
@@ -35,18 +54,26 @@ RIDGE = 1e-6  # relative to each parameter's diagonal entry of F
 
 
 @eqx.filter_jit
-def fisher_information(obs: Observer, u, pose, q, weight) -> jax.Array:
-    """((NFIT + 6), (NFIT + 6)) Σ_i c_i J_iᵀ J_i (px⁻² per σ² = 1 px²) at the equilibrium
-    ``q`` of ``u``, with the equilibrium's explicit Jacobian (no tangent solves)."""
+def feature_jacobian(obs: Observer, u, pose, q) -> tuple[jax.Array, jax.Array]:
+    """``(J (n, 2, NFIT + 6) px per unit, uv (n, 2) px)``: the features' Jacobian with respect
+    to (u, pose) at the equilibrium ``q`` of ``u``, with the equilibrium's explicit Jacobian
+    (no tangent solves), and the features there."""
 
     def features(theta, z):
         return project_points(obs, theta[NFIT:], points_3d(obs, theta[:NFIT], z))
 
     theta = jnp.concatenate([u, pose])
     _, dq_du = linearization(obs, u, q)
-    j = jax.jacfwd(features)(theta, q)  # (n, 2, NFIT + 6)
+    j = jax.jacfwd(features)(theta, q)
     j = j.at[..., :NFIT].add(jax.jacfwd(features, argnums=1)(theta, q) @ dq_du.astype(j.dtype))
-    return jnp.einsum("n,nap,naq->pq", weight, j, j)
+    return j, features(theta, q)
+
+
+def fisher_information(jac, weight) -> np.ndarray:
+    """((NFIT + 6), (NFIT + 6)) Σ_i c_i J_iᵀ J_i (per σ² = 1 px²) of the Jacobian ``jac``
+    (n, 2, NFIT + 6) of :func:`feature_jacobian` and point weights ``weight`` (n,)."""
+    j = np.asarray(jac, np.float64)
+    return np.einsum("n,nap,naq->pq", np.asarray(weight, np.float64), j, j)
 
 
 def control_covariance(fisher: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -74,26 +101,78 @@ def residual_sigma(uv_fit, target, weight, dof: int, floor: float = SIGMA_FLOOR_
     return float(max(np.sqrt(e2 / max(n, 1.0)), floor))
 
 
-@eqx.filter_jit
-def _at_solution(obs: Observer, u, pose, q, weight):
-    return fisher_information(obs, u, pose, q, weight), project_points(obs, pose,
-                                                                       points_3d(obs, u, q))
+def objective_information(settings: FitSettings, jac, uv_fit, target, weight, u,
+                          u_prev) -> np.ndarray:
+    """(P, P) the Gauss–Newton Hessian A of the fit's whole cost at ``u`` (see the module
+    docstring), per σ² = 1 px²: P = NFIT + 6 with the pose fitted, NFIT with it given.
+    ``jac``, ``uv_fit`` from :func:`feature_jacobian`, ``target`` (n, 2) px, ``weight`` (n,),
+    ``u_prev`` (NFIT,) the previous frame's controls (its temporal prior)."""
+    w = np.asarray(weight, np.float64)
+    if settings.robust_px > 0:  # the reweighted least squares' weights ρ'(|e|²)
+        e2 = np.sum((np.asarray(uv_fit, np.float64) - np.asarray(target)) ** 2, axis=-1)
+        w = w / np.sqrt(1.0 + e2 / settings.robust_px**2)
+    a = fisher_information(jac, w)
+    prev = jnp.asarray(u_prev)
+    jr = np.asarray(jax.jacfwd(lambda v: prior_residual(settings, v, prev))(jnp.asarray(u)),
+                    np.float64)
+    a[:NFIT, :NFIT] += np.sum(weight) * jr.T @ jr
+    return a if settings.pose == "joint" else a[:NFIT, :NFIT]
 
 
-def frame_std(obs: Observer, fit, uv, confidence, floor: float = SIGMA_FLOOR_PX):
-    """(std (nframe, NFIT), Fisher (nframe, NFIT + 6, NFIT + 6) per px², sigma (nframe,) px)
-    of a :class:`~facejax.fit.frame.FrameFit`, each frame at its own solution and noise."""
+def bounded_std(mean, std, lo, hi) -> np.ndarray:
+    """The standard deviation of N(``mean``, ``std``²) restricted to [``lo``, ``hi``]
+    (elementwise): ``std`` well inside, 0.60 ``std`` at a bound, (hi − lo)/√12 when ``std`` is
+    much wider than the box."""
+    from scipy.stats import truncnorm
+
+    mean, lo, hi = (np.asarray(a, np.float64) for a in (mean, lo, hi))
+    # Past 100 box widths the restricted spread is the uniform's to 1e-5, and truncnorm
+    # loses its precision.
+    s = np.clip(np.asarray(std, np.float64), 1e-12 * (hi - lo), 100.0 * (hi - lo))
+    return truncnorm.std((lo - mean) / s, (hi - mean) / s, loc=mean, scale=s)
+
+
+class FrameUncertainty(NamedTuple):
+    """A clip's per-frame uncertainty (:func:`frame_std`)."""
+
+    std: np.ndarray  # (nframe, NFIT) the fit's posterior σ within the bounds (reported)
+    feature_std: np.ndarray  # (nframe, NFIT) the features' σ alone (identifiability)
+    fisher: np.ndarray  # (nframe, NFIT + 6, NFIT + 6) the features' information, per px²
+    sigma: np.ndarray  # (nframe,) px, the feature noise of each frame's residual
+
+
+def previous_controls(u: np.ndarray, batch_frames: int = 1) -> np.ndarray:
+    """(nframe, NFIT): each frame's temporal-prior controls in
+    :func:`facejax.fit.frame.fit_frames`, the last answer of the batch before (0 at first)."""
+    b = max(1, int(batch_frames))
+    start = (np.arange(len(u)) // b) * b
+    return np.where((start > 0)[:, None], u[np.maximum(start - 1, 0)], 0.0)
+
+
+def frame_std(obs: Observer, fit, uv, confidence, settings: FitSettings | None = None,
+              floor: float = SIGMA_FLOOR_PX) -> FrameUncertainty:
+    """The uncertainty of a :class:`~facejax.fit.frame.FrameFit` made with ``settings``
+    (default :class:`~facejax.fit.frame.FitSettings`), each frame at its own solution and
+    noise."""
+    settings = FitSettings() if settings is None else settings
     dtype = obs.basis.origin.dtype
-    stds, fishers, sigmas = [], [], []
+    lo, hi = fit_bounds()
+    u_prev = previous_controls(np.asarray(fit.u), settings.batch_frames)
+    stds, feature_stds, fishers, sigmas = [], [], [], []
     for k in range(len(fit.u)):
         u, p, q = (jnp.asarray(a[k], dtype) for a in (fit.u, fit.pose, fit.q))
-        f, uv_fit = _at_solution(obs, u, p, q, jnp.asarray(confidence[k], dtype))
-        f = np.asarray(f, np.float64)
+        jac, uv_fit = feature_jacobian(obs, u, p, q)
+        f = fisher_information(jac, confidence[k])
         sigma = residual_sigma(np.asarray(uv_fit), uv[k], confidence[k], NFIT + 6, floor)
-        stds.append(np.sqrt(np.clip(np.diag(control_covariance(f, sigma)), 0, None)))
+        feature_stds.append(np.sqrt(np.clip(np.diag(control_covariance(f, sigma)), 0, None)))
+        a = objective_information(settings, jac, uv_fit, uv[k], confidence[k], fit.u[k],
+                                  u_prev[k])
+        s = np.sqrt(np.clip(np.diag(control_covariance(a, sigma)), 0, None))
+        stds.append(bounded_std(np.clip(fit.u[k], lo, hi), s, lo, hi))
         fishers.append(f)
         sigmas.append(sigma)
-    return np.stack(stds), np.stack(fishers), np.asarray(sigmas)
+    return FrameUncertainty(np.stack(stds), np.stack(feature_stds), np.stack(fishers),
+                            np.asarray(sigmas))
 
 
 def identifiability(fisher: np.ndarray, sigma_px: float | np.ndarray = 1.0,
