@@ -68,6 +68,25 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into `head` and closed early: not an error
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (silence the flush at exit)
         return 0
+    except Exception as err:  # a bug, or the machine (memory): one line, the traceback kept
+        if os.environ.get("FACEJAX_DEBUG"):
+            raise
+        path = _save_traceback(args.command)
+        print(f"facejax {args.command}: internal error: {type(err).__name__}: "
+              f"{str(err).splitlines()[0] if str(err) else ''} (the traceback is in {path}; "
+              "FACEJAX_DEBUG=1 shows it here)", file=sys.stderr)
+        return 1
+
+
+def _save_traceback(command: str) -> str:
+    """Write the current exception's traceback to a new file in the temp folder; its path."""
+    import tempfile
+    import traceback
+
+    fd, path = tempfile.mkstemp(prefix=f"facejax-{command}-", suffix=".traceback.txt")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(f"facejax {' '.join(sys.argv[1:])}\n\n{traceback.format_exc()}")
+    return path
 
 
 if __name__ == "__main__":

@@ -724,7 +724,7 @@ def kind_fit(cfg: Config, out: Path, progress) -> dict:
         inp = out / "tracking"
     args = argparse.Namespace(input=str(inp), config=None, solver=None, method=f.method,
                               transducer=f.transducer, level=f.level, max_frames=None,
-                              retarget_level=None, mode=f.mode)
+                              mode=f.mode)
     (out / "fit").mkdir(parents=True, exist_ok=True)
     s = fit_into(out / "fit", args, progress, feats=feats,
                  settings=FitSettings.from_config(f))

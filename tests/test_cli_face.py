@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -113,6 +114,29 @@ def _one_line_error(capsys, argv, *needles):
     for needle in needles:
         assert needle in err, err
     return err
+
+
+def test_an_unexpected_error_is_one_line_and_keeps_its_traceback(capsys, monkeypatch):
+    """A bug (not bad input) still ends in one line and exit 1, naming a file that holds the
+    traceback; FACEJAX_DEBUG=1 raises it instead."""
+    from facejax.commands import face
+
+    def broken(args):
+        raise ZeroDivisionError("a bug\nsecond line")
+
+    monkeypatch.setattr(face, "cmd_info", broken)
+    monkeypatch.delenv("FACEJAX_DEBUG", raising=False)
+    assert main(["info"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert "internal error: ZeroDivisionError: a bug" in err
+    path = err.split("the traceback is in ")[1].split(";")[0]
+    text = open(path).read()
+    assert "Traceback" in text and "in broken" in text
+    os.remove(path)
+    monkeypatch.setenv("FACEJAX_DEBUG", "1")
+    with pytest.raises(ZeroDivisionError):
+        main(["info"])
 
 
 def test_bad_face_options_exit_2_with_one_line(capsys, tmp_path):

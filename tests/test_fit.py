@@ -225,7 +225,65 @@ def test_fit_command_reports_a_missing_input(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize(("extra", "needles"), [
+    (["--retarget", "9"], ("--retarget 9", "0-3")),
+    (["--retarget", "none.obj"], ("--retarget none.obj", "no such file")),
+    (["--retarget", "{mesh}"], ("--retarget-landmarks FILE",)),
+    (["--retarget", "{mesh}", "--retarget-landmarks", "none.json"], ("none.json",)),
+    (["--retarget", "{mesh}", "--retarget-landmarks", "{mesh}", "--retarget-units", "ft"],
+     ("--retarget-units", "'ft'")),
+    (["--retarget", "1", "--retarget-units", "cm"], ("generic-face level",)),
+    (["--retarget-landmarks", "{mesh}"], ("--retarget MESH",)),
+])
+def test_fit_command_refuses_a_bad_retarget_face_before_any_work(tmp_path, capsys, extra,
+                                                                 needles):
+    from facejax.cli import main
+
+    feats = tmp_path / "features.csv"
+    feats.write_text("frame,landmark,u,v,confidence\n")
+    mesh = tmp_path / "head.obj"
+    mesh.write_text("v 0 0 0\n")
+    argv = ["fit", str(feats), "--out", str(tmp_path / "o"),
+            *(a.format(mesh=mesh) for a in extra)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and all(n in err for n in needles), err
+    assert not (tmp_path / "o").exists()
+
+
 # ----------------------------------------------------------------------------- outputs
+
+
+def test_retarget_plays_recovered_controls_on_an_imported_face(tmp_path):
+    """``--retarget MESH``: the controls on another face, here the generic face widened 12 %
+    and written out as an OBJ with its landmarks, then imported: the smile's frame moves the
+    skin by millimetres, and the video holds every frame."""
+    import dataclasses
+
+    import cv2
+
+    from facejax.commands.face import build
+    from facejax.commands.fit import write_retarget
+    from facejax.controls import CONTROL_NAMES
+    from facejax.mesh import generic_face
+    from facejax.mesh.io import save_face
+
+    face = generic_face(0)
+    wide = dataclasses.replace(face, vertices=face.vertices * [1.12, 1.0, 1.0], name="wide")
+    mesh, lms = save_face(wide, tmp_path / "wide" / "wide.obj")
+    b = build({"mesh": str(mesh), "landmarks": str(lms), "units": None})
+    u = np.zeros((2, len(CONTROL_NAMES)))
+    for side in "lr":
+        u[1, CONTROL_NAMES.index(f"zygomaticus_major_{side}")] = 0.7
+    out = tmp_path / "rt"
+    out.mkdir()
+    figures = write_retarget(out, b, u, 10.0, 128)
+    assert figures["face"] == "wide" and figures["frames"] == 2
+    assert figures["max_skin_displacement_mm"] > 2.0, figures
+    cap = cv2.VideoCapture(str(out / "retarget.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 2
+    cap.release()
+    assert cv2.imread(str(out / "retarget_face.png")).shape == (128, 128, 3)
 
 
 def test_au_intensities_recover_an_action_unit():

@@ -1,7 +1,7 @@
 """``facejax fit``: muscle activations from video features by gradient optimisation.
 
 ``facejax fit INPUT --out DIR [--config FILE] [--mode frame] [--solver NAME] [--level N]
-[--method gradient|transducer|hybrid --transducer DIR] [--retarget-level N]`` where INPUT is a
+[--method gradient|transducer|hybrid --transducer DIR] [--retarget FACE]`` where INPUT is a
 video (tracked first with the default tracker, using the ``camera.json`` beside it when there is
 one), a ``facejax track`` results folder, or its ``features.csv``. Writes:
 
@@ -17,7 +17,12 @@ one), a ``facejax track`` results folder, or its ``features.csv``. Writes:
   activations.png      activation curves with ±2σ bands (the most active controls)
   residuals.png        reprojection residual and solver iterations per frame
   resynthesis.mp4      input | resynthesized face | input with tracked (red) and fitted (green)
-                       points; retarget.mp4 with --retarget-level
+                       points
+  retarget.mp4         with --retarget FACE: the recovered controls on another face, a generic
+                       level (``--retarget 2``) or an imported mesh (``--retarget head.obj
+                       --retarget-landmarks head.landmarks.json [--retarget-units cm]``),
+                       frame by frame at static equilibrium; retarget_face.png its frame
+                       of the largest skin displacement
   tracking/            the tracker's results when INPUT was a video
   config.json          what was run (written last)
 
@@ -69,9 +74,15 @@ def register(subparsers) -> None:
                         "tracker's face, else 0)")
     p.add_argument("--max-frames", type=int, default=None, metavar="N",
                    help="fit only the first N frames")
-    p.add_argument("--retarget-level", type=int, default=None, metavar="N",
-                   help="also resynthesize the recovered activations on the generic face at "
-                        "level N (retarget.mp4)")
+    p.add_argument("--retarget", default=None, metavar="FACE",
+                   help="also resynthesize the recovered controls on another face "
+                        "(retarget.mp4): a generic-face level 0-3, or an imported mesh file "
+                        "(OBJ, PLY, STL, GLB, glTF, OFF) with --retarget-landmarks")
+    p.add_argument("--retarget-landmarks", default=None, metavar="FILE",
+                   help="landmark JSON of the --retarget mesh: landmark name or iBUG index -> "
+                        "vertex index")
+    p.add_argument("--retarget-units", default=None, metavar="UNIT",
+                   help="length unit of the --retarget mesh: m, cm or mm (default m)")
     p.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a facejax results folder")
     p.set_defaults(handler=cmd_fit)
@@ -243,22 +254,79 @@ def write_resynthesis(path: Path, b, obs, fit, feats, frames, tick=None) -> None
     write_video(path, out, fps=feats.fps)
 
 
-def write_retarget(path: Path, level: int, full_u: np.ndarray, fps: float, size, tick=None):
-    """The recovered controls on the generic face at ``level`` (static equilibria)."""
-    from facejax.commands.face import build
+def retarget_spec(args) -> dict | None:
+    """The face of ``--retarget`` as a :func:`facejax.commands.face.face_spec` (``{"level"}``
+    or ``{"mesh", "landmarks", "units"}``), or None without it; a bad value is a
+    :class:`FacejaxError` naming the option."""
+    from facejax.commands.face import MAX_LEVEL, MIN_LEVEL, UNITS
+
+    face = getattr(args, "retarget", None)
+    landmarks = getattr(args, "retarget_landmarks", None)
+    units = getattr(args, "retarget_units", None)
+    if face is None:
+        if landmarks is not None or units is not None:
+            raise FacejaxError("--retarget-landmarks and --retarget-units apply to an imported "
+                               "face: give it with --retarget MESH")
+        return None
+    if face.strip().lstrip("-").isdigit():
+        level = int(face)
+        if not MIN_LEVEL <= level <= MAX_LEVEL:
+            raise FacejaxError(f"--retarget {face}: a generic-face level must be in "
+                               f"{MIN_LEVEL}-{MAX_LEVEL}")
+        if landmarks is not None or units is not None:
+            raise FacejaxError(f"--retarget {face} is a generic-face level: "
+                               "--retarget-landmarks and --retarget-units apply to a mesh")
+        return {"level": level}
+    mesh = Path(face)
+    if not mesh.is_file():
+        raise FacejaxError(f"--retarget {face}: expected a generic-face level "
+                           f"({MIN_LEVEL}-{MAX_LEVEL}) or a mesh file, and no such file exists")
+    if landmarks is None:
+        raise FacejaxError(f"--retarget {face} needs --retarget-landmarks FILE (its landmark "
+                           "JSON)")
+    if not Path(landmarks).is_file():
+        raise FacejaxError(f"--retarget-landmarks {landmarks}: no such file")
+    if units is not None and units not in UNITS:
+        raise FacejaxError(f"--retarget-units must be one of {', '.join(UNITS)}, got {units!r}")
+    return {"mesh": str(mesh.resolve()), "landmarks": str(Path(landmarks).resolve()),
+            "units": units}
+
+
+def write_retarget(folder: Path, b, full_u: np.ndarray, fps: float, size: int,
+                   tick=None) -> dict:
+    """``retarget.mp4`` and ``retarget_face.png`` (its frame of the largest skin displacement)
+    in ``folder``: the controls ``full_u`` (nframe, ncontrol) on the face ``b`` (a
+    :class:`~facejax.commands.face.Built`), each frame at its static equilibrium, warm-started
+    from the one before. Returns the figures for the summary."""
+    import jax.numpy as jnp
+
+    from facejax.commands.common import write_png
+    from facejax.controls import face_controls
+    from facejax.face import skin_positions
+    from facejax.integrate import equilibrium
     from facejax.scene import FaceRenderer
-    from facejax.simulation import static_pose
     from facejax.vision.video import write_video
 
-    b = build({"level": level})
     renderer = FaceRenderer(b.face, size, size, supersample=1)
-    x0, frames = None, []
+    x, frames, disp = None, [], []
+    rest = np.asarray(skin_positions(b.model, b.model.rest), np.float64)
+    t = time.perf_counter()
     for u in full_u:
-        skin = static_pose(b.model, u, x0=x0)
+        x = equilibrium(b.model, face_controls(b.model, jnp.asarray(u, b.model.rest.dtype)),
+                        x0=x).x
+        skin = np.asarray(skin_positions(b.model, x), np.float64)
+        if not np.all(np.isfinite(skin)):
+            raise FacejaxError(f"retargeting onto {b.face.name}: the equilibrium of frame "
+                               f"{len(frames)} is not finite")
+        disp.append(float(np.max(np.linalg.norm(skin - rest, axis=1))))
         frames.append(np.ascontiguousarray(renderer.render(skin)))
         if tick is not None:
             tick()
-    write_video(path, frames, fps=fps)
+    write_video(folder / "retarget.mp4", frames, fps=fps)
+    write_png(folder / "retarget_face.png", frames[int(np.argmax(disp))])
+    return {"face": b.face.name, "vertices": int(b.face.nvert), "frames": len(frames),
+            "max_skin_displacement_mm": round(1e3 * max(disp), 3),
+            "seconds": round(time.perf_counter() - t, 3)}
 
 
 def fit_errors(full_u, truth, nframe, against: str = "activation", std=None) -> dict:
@@ -310,6 +378,13 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
     method = args.method or "gradient"
     if method != "gradient" and not args.transducer:
         raise FacejaxError(f"--method {method} needs --transducer DIR (a trained transducer)")
+    retarget_face = None
+    if retarget_spec(args) is not None:  # a bad mesh fails here, before the fit
+        from facejax.commands.face import build
+
+        t = time.perf_counter()
+        retarget_face = build(retarget_spec(args))
+        timings["retarget_model_s"] = time.perf_counter() - t
     inp = Path(args.input)
     video = None
     if feats is None:
@@ -395,10 +470,11 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
     task = prog.add_task("writing resynthesis.mp4", total=n)
     write_resynthesis(folder / "resynthesis.mp4", b, obs, fit, _slice(feats, n), frames,
                       lambda: prog.advance(task))
-    if args.retarget_level is not None:
-        task = prog.add_task(f"retargeting to level {args.retarget_level}", total=n)
-        write_retarget(folder / "retarget.mp4", args.retarget_level, full_u, feats.fps,
-                       min(512, feats.height), lambda: prog.advance(task))
+    retarget = None
+    if retarget_face is not None:
+        task = prog.add_task(f"retargeting onto {retarget_face.face.name}", total=n)
+        retarget = write_retarget(folder, retarget_face, full_u, feats.fps,
+                                  min(512, feats.height), lambda: prog.advance(task))
     timings["video_s"] = time.perf_counter() - t
     truth = fio.read_truth(feats.clip_folder or (video.parent if video else None), n)
     if seq is not None:
@@ -424,6 +500,8 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
                             else fit_errors(full_u, truth, n, "excitation")),
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
     }
+    if retarget is not None:
+        summary["retarget"] = {"spec": retarget_spec(args), **retarget}
     if seq is not None:
         summary["mode"] = "sequence"
         summary["sequence"] = {
@@ -440,7 +518,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
     write_json(folder / "summary.json", summary)
     cfg = {"command": "fit", "input": str(inp), "method": method, "mode": mode,
            "settings": settings.__dict__, "face": spec, "max_frames": args.max_frames,
-           "retarget_level": args.retarget_level, "versions": versions()}
+           "retarget": retarget_spec(args), "versions": versions()}
     write_json(folder / "config.json", cfg)
     return summary
 
@@ -531,8 +609,7 @@ def cmd_fit(args) -> int:
         raise FacejaxError(f"{inp}: no such video, features folder or file")
     if args.level is not None and not 0 <= args.level <= 3:
         raise FacejaxError(f"--level must be in 0-3, got {args.level}")
-    if args.retarget_level is not None and not 0 <= args.retarget_level <= 3:
-        raise FacejaxError(f"--retarget-level must be in 0-3, got {args.retarget_level}")
+    retarget_spec(args)
     settings_from(args)  # config errors before any work
     out = Path(args.out)
     check_out(out, args.force)
@@ -582,7 +659,7 @@ def inverse_demo(folder: Path, prog, level: int = 0, size: int = 384,
     feats = _track_video(folder / "clip" / "video.mp4", folder / "tracking", prog)
     args = argparse.Namespace(input=str(folder / "tracking"), config=None, solver=solver,
                               method=None, transducer=None, level=level, max_frames=None,
-                              retarget_level=None, mode=None)
+                              mode=None)
     (folder / "fit").mkdir()
     feats.clip_folder = folder / "clip"
     from facejax.fit.frame import FitSettings
