@@ -29,6 +29,24 @@ def framing_camera(face: FaceMesh, width: int, height: int, fov_deg: float = 25.
     return frontal_camera(width, height, distance=dist, fov_deg=fov_deg, target=target)
 
 
+def view_pose(face: FaceMesh, yaw_deg: float = 0.0, pitch_deg: float = 0.0):
+    """``(rvec (3,), tvec (3,))``: a head pose for :meth:`FaceRenderer.render` that shows the
+    face from another angle, turned ``yaw_deg`` about the vertical axis (positive: toward the
+    subject's left, its right cheek toward the camera) and then ``pitch_deg`` about the
+    horizontal one (positive: chin up), about the centre of its bounding box, so that it stays
+    in a :func:`framing_camera`'s view."""
+    import cv2
+
+    a, b = math.radians(yaw_deg), math.radians(pitch_deg)
+    yaw = np.array([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0],
+                    [-math.sin(a), 0.0, math.cos(a)]])
+    pitch = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(b), -math.sin(b)],
+                      [0.0, math.sin(b), math.cos(b)]])
+    r = pitch @ yaw
+    c = 0.5 * (face.vertices.min(0) + face.vertices.max(0))
+    return cv2.Rodrigues(r)[0].ravel(), c - r @ c
+
+
 ORAL_CAVITY_RGB = (0.22, 0.07, 0.07)
 
 
@@ -98,6 +116,20 @@ class FaceRenderer:
         try:
             self.renderer.camera = posed_camera(cam, *head_pose)
             return self.renderer.render(meshes)
+        finally:
+            self.renderer.camera = cam
+
+    def visible(self, skin: np.ndarray, points: np.ndarray, head_pose=None) -> np.ndarray:
+        """(n,) bool: which face-frame points (n, 3) m, e.g. landmarks, the skin (nvert, 3)
+        does not hide from the camera after ``head_pose`` (one depth render)."""
+        from facejax.render import Mesh
+        from facejax.vision.camera import posed_camera
+
+        cam = self.renderer.camera
+        try:
+            if head_pose is not None:
+                self.renderer.camera = posed_camera(cam, *head_pose)
+            return self.renderer.visible([Mesh(skin, self.face.faces)], points)
         finally:
             self.renderer.camera = cam
 

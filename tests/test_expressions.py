@@ -121,7 +121,7 @@ def test_simulate_writes_a_complete_results_folder(tmp_path, capsys):
     tl.write_text(TIMELINE)
     out = tmp_path / "run"
     assert main(["simulate", "--timeline", str(tl), "--level", "0", "--size", "96",
-                 "--out", str(out)]) == 0
+                 "--yaw", "20", "--show-landmarks", "--out", str(out)]) == 0
     names = {p.name for p in out.iterdir()}
     assert {"video.mp4", "contact_sheet.png", "activations.csv", "landmarks3d.csv",
             "face_final.glb", "face_final.obj", "summary.json", "config.json"} <= names
@@ -131,6 +131,13 @@ def test_simulate_writes_a_complete_results_folder(tmp_path, capsys):
     assert lm[0] == ["frame", "landmark", "x", "y", "z"] and len(lm) == 1 + 4 * 68
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 4 and summary["displacement_mm"]["max"] > 0.5
+    config = json.loads((out / "config.json").read_text())
+    assert config["view_deg"] == {"yaw": 20.0, "pitch": 0.0} and config["show_landmarks"]
+    import cv2
+
+    sheet = cv2.imread(str(out / "contact_sheet.png"))[..., ::-1].astype(int)
+    green = np.all(np.abs(sheet - [20, 160, 40]) < 40, axis=-1)  # the landmarks' dots
+    assert green.sum() > 4 * 68, green.sum()
 
 
 def test_simulate_bad_input_is_one_line_and_leaves_no_folder(tmp_path, capsys):
@@ -143,6 +150,12 @@ def test_simulate_bad_input_is_one_line_and_leaves_no_folder(tmp_path, capsys):
     assert not out.exists()
     assert main(["simulate", "--timeline", str(tmp_path / "none.toml"), "--out", str(out)]) == 2
     assert "no such timeline file" in capsys.readouterr().err
+    for opt, value in (("--yaw", "120"), ("--pitch", "nan")):
+        assert main(["simulate", "--expression", "happiness", opt, value, "--out",
+                     str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert f"{opt} must be in" in err and len(err.splitlines()) == 1, err
+    assert not out.exists()
 
 
 def test_every_shipped_timeline_loads():

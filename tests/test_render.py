@@ -341,3 +341,28 @@ def test_large_and_offscreen_triangles_cover_the_frame():
     # a face with a vertex behind the camera is skipped rather than drawn wrapped around
     behind = Mesh([[-0.1, -0.1, 0.08], [0.1, -0.1, 0.08], [0.0, 0.1, 2.0]], [[0, 1, 2]])
     assert len(rasterize(cam, [behind]).pix) == 0
+
+
+def test_view_pose_turns_the_head_about_its_centre():
+    """``--yaw/--pitch``: the pose is a rotation about the face's bounding-box centre (which
+    stays where it was on screen), the yaw foreshortens the eyes' span by cos(yaw) to within
+    perspective, and the turned head hides some of its far side's landmarks."""
+    import cv2
+
+    from facejax.mesh import generic_face
+    from facejax.scene import FaceRenderer, view_pose
+
+    face = generic_face(0)
+    r = FaceRenderer(face, 256, 256, supersample=1)
+    rvec, tvec = view_pose(face, 35.0, 10.0)
+    rot = cv2.Rodrigues(rvec)[0]
+    c = 0.5 * (face.vertices.min(0) + face.vertices.max(0))
+    np.testing.assert_allclose(rot @ c + tvec, c, atol=1e-12)
+    np.testing.assert_allclose(rot @ [0.0, 1.0, 0.0], [0.0, np.cos(np.radians(10)),
+                                                       np.sin(np.radians(10))], atol=1e-12)
+    p = face.vertices[face.ibug68]
+    front, turned = r.project(p), r.project(p, view_pose(face, 35.0))
+    span = np.linalg.norm(turned[36] - turned[45]) / np.linalg.norm(front[36] - front[45])
+    assert span == pytest.approx(np.cos(np.radians(35.0)), abs=0.03)
+    shown = r.visible(face.vertices, p, view_pose(face, 60.0))
+    assert shown[:8].all() and not shown[9:17].all()  # the jaw's near half, not its far half

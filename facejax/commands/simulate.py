@@ -1,11 +1,12 @@
 """``facejax simulate`` and ``facejax expressions``: muscle-driven expressions, rendered.
 
 ``facejax simulate --expression NAME | --timeline FILE [--level N] [--fps F] [--duration S]
-[--out DIR]`` rolls the face out under the controls of a preset expression (neutral → the
-expression over 0.4 s, then held) or of a keyframed timeline (format: :mod:`facejax.expressions`)
-and writes a results folder:
+[--yaw DEG] [--pitch DEG] [--show-landmarks] [--out DIR]`` rolls the face out under the controls
+of a preset expression (neutral → the expression over 0.4 s, then held) or of a keyframed
+timeline (format: :mod:`facejax.expressions`) and writes a results folder:
 
-  video.mp4          the rendered face (texture, eyes following the gaze)
+  video.mp4          the rendered face (texture, eyes following the gaze), frontal or seen
+                     turned (--yaw, --pitch), with the visible landmarks (--show-landmarks)
   contact_sheet.png  eight frames in a grid
   activations.csv    frame,time,<control names>: the commanded controls of every frame
   muscle_activation.csv  frame,time,<muscles>: activations after activation dynamics
@@ -65,6 +66,13 @@ def register(subparsers) -> None:
                         "step")
     p.add_argument("--size", type=int, default=512, metavar="PX",
                    help="video width and height, pixels (default 512)")
+    p.add_argument("--yaw", type=float, default=0.0, metavar="DEG",
+                   help="view the head turned by DEG degrees about the vertical axis (-90 to "
+                        "90; positive: toward the subject's left; default 0, frontal)")
+    p.add_argument("--pitch", type=float, default=0.0, metavar="DEG",
+                   help="and tilted by DEG degrees (-60 to 60; positive: chin up)")
+    p.add_argument("--show-landmarks", action="store_true",
+                   help="draw the 68 iBUG landmarks on the video and contact sheet")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
                    help=f"results folder (default {DEFAULT_OUT})")
     p.add_argument("--force", action="store_true",
@@ -133,6 +141,9 @@ def cmd_simulate(args) -> int:
     spec = face_spec(args)
     if not 64 <= args.size <= 2048:
         raise FacejaxError(f"--size must be in 64-2048 pixels, got {args.size}")
+    for name, value, limit in (("--yaw", args.yaw, 90.0), ("--pitch", args.pitch, 60.0)):
+        if not -limit <= value <= limit:  # (NaN fails too)
+            raise FacejaxError(f"{name} must be in [-{limit:g}, {limit:g}] degrees, got {value}")
     tl, fps, duration = _timeline(args)
     if fps > 1000:
         raise FacejaxError(f"--fps must be in (0, 1000], got {fps}")
@@ -166,8 +177,13 @@ def cmd_simulate(args) -> int:
             tmp.mkdir(parents=True)
             task = prog.add_task("rendering", total=len(clip.times))
             t = time.perf_counter()
+            view = None
+            if args.yaw or args.pitch:
+                from facejax.scene import view_pose
+
+                view = view_pose(b.face, args.yaw, args.pitch)
             write_clip_media(tmp, b.face, clip, fps, args.size, lambda: prog.advance(task),
-                             title=tl.source)
+                             title=tl.source, landmarks=args.show_landmarks, head_pose=view)
             timings["render_s"] = time.perf_counter() - t
             write_clip_tables(tmp, b.model, b.face, clip)
             timings["total_s"] = time.perf_counter() - t0
@@ -176,6 +192,8 @@ def cmd_simulate(args) -> int:
             write_json(tmp / "config.json", {
                 "command": "simulate", "face": spec, "fps": fps, "duration": duration,
                 "integrator": args.integrator, "size": args.size,
+                "view_deg": {"yaw": args.yaw, "pitch": args.pitch},
+                "show_landmarks": args.show_landmarks,
                 "timeline": {"source": tl.source, "times": tl.times.tolist(),
                              "easing": list(tl.easing),
                              "keyframes": [_nonzero(v) for v in tl.values]},
@@ -218,10 +236,11 @@ def write_clip_tables(folder: Path, model, face, clip) -> None:
 def write_clip_media(folder: Path, face, clip, fps: float, size: int, tick, title: str = "",
                      sheet_frames=None, sheet_labels=None, fourcc: str = "mp4v",
                      supersample: int = 2, landmarks: bool = False, video: bool = True,
-                     sheet: bool = True, meshes=("obj", "glb")) -> None:
+                     sheet: bool = True, meshes=("obj", "glb"), head_pose=None) -> None:
     """video.mp4 (with ``video``: codec ``fourcc``, rendered at ``supersample`` times the size
-    per axis; ``landmarks`` draws the iBUG-68 points), contact_sheet.png (with ``sheet``) and
-    the final mesh in each of the formats ``meshes`` (face_final.obj/.glb/.ply) of a clip."""
+    per axis; ``landmarks`` draws the iBUG-68 points; ``head_pose`` (rvec, tvec) views the head
+    posed, e.g. :func:`facejax.scene.view_pose`), contact_sheet.png (with ``sheet``) and the
+    final mesh in each of the formats ``meshes`` (face_final.obj/.glb/.ply) of a clip."""
     import cv2
     import numpy as np
 
@@ -235,9 +254,15 @@ def write_clip_media(folder: Path, face, clip, fps: float, size: int, tick, titl
     renderer = FaceRenderer(face, size, size, supersample=supersample)
     frames = []
     for k, skin in enumerate(clip.skin if video or sheet else ()):
-        img = np.ascontiguousarray(renderer.render(skin, gaze=clip.controls[k, gi:gi + 2]))
+        img = np.ascontiguousarray(renderer.render(skin, gaze=clip.controls[k, gi:gi + 2],
+                                                   head_pose=head_pose))
         if landmarks:
-            img = overlay_points(img, renderer.project(skin[face.ibug68]), (20, 160, 40))
+            points = skin[face.ibug68]
+            # Turned, the head hides some of its landmarks. (Seen frontally, the jawline's are
+            # on the silhouette edge-on, where a depth test can call them hidden: all drawn.)
+            seen = None if head_pose is None else renderer.visible(skin, points, head_pose)
+            img = overlay_points(img, renderer.project(points, head_pose), (20, 160, 40),
+                                 mask=seen)
         cv2.putText(img, f"t = {clip.times[k]:.2f} s", (10, size - 12),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.5, (40, 40, 40), 1, cv2.LINE_AA)
         frames.append(img)
