@@ -9,6 +9,7 @@ one), a ``facejax track`` results folder, or its ``features.csv``. Writes:
                        observable from skin features and is written as 0)
   activations_std.csv  frame,time,<controls>: standard deviations from the Gauss–Newton
                        Hessian of the fit's cost (features and priors), within the bounds
+                       (with --mode sequence: of the per-frame fit the sequence starts from)
   aus.csv              frame,time,AU1,...: FACS intensities (non-negative least squares)
   head_pose.csv        frame,rx,ry,rz,tx,ty,tz: the fitted head pose
   summary.json         per-frame residual (px), convergence flag, iterations, time per frame,
