@@ -37,7 +37,8 @@ def view_pose(face: FaceMesh, yaw_deg: float = 0.0, pitch_deg: float = 0.0):
     in a :func:`framing_camera`'s view."""
     import cv2
 
-    a, b = math.radians(yaw_deg), math.radians(pitch_deg)
+    # (Negated: a positive turn about +x tips the nose down, the chin toward the chest.)
+    a, b = math.radians(yaw_deg), -math.radians(pitch_deg)
     yaw = np.array([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0],
                     [-math.sin(a), 0.0, math.cos(a)]])
     pitch = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(b), -math.sin(b)],

@@ -358,10 +358,12 @@ def test_view_pose_turns_the_head_about_its_centre():
     rot = cv2.Rodrigues(rvec)[0]
     c = 0.5 * (face.vertices.min(0) + face.vertices.max(0))
     np.testing.assert_allclose(rot @ c + tvec, c, atol=1e-12)
-    np.testing.assert_allclose(rot @ [0.0, 1.0, 0.0], [0.0, np.cos(np.radians(10)),
-                                                       np.sin(np.radians(10))], atol=1e-12)
     p = face.vertices[face.ibug68]
     front, turned = r.project(p), r.project(p, view_pose(face, 35.0))
+    up = r.project(p, view_pose(face, 0.0, 20.0))
+    # Chin up: the nose tip (30) rises on screen toward the brows, away from the chin (8).
+    assert up[30, 1] < front[30, 1] and up[8, 1] - up[30, 1] > front[8, 1] - front[30, 1]
+    assert turned[30, 0] > front[30, 0]  # turned to its left: the nose to the viewer's right
     span = np.linalg.norm(turned[36] - turned[45]) / np.linalg.norm(front[36] - front[45])
     assert span == pytest.approx(np.cos(np.radians(35.0)), abs=0.03)
     shown = r.visible(face.vertices, p, view_pose(face, 60.0))
