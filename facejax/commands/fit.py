@@ -22,8 +22,9 @@ one), a ``facejax track`` results folder, or its ``features.csv``. Writes:
   retarget.mp4         with --retarget FACE: the recovered controls on another face, a generic
                        level (``--retarget 2``) or an imported mesh (``--retarget head.obj
                        --retarget-landmarks head.landmarks.json [--retarget-units cm]``),
-                       frame by frame at static equilibrium; retarget_face.png its frame
-                       of the largest skin displacement
+                       frame by frame at static equilibrium (of the muscles' activations
+                       after their dynamics, with --mode sequence); retarget_face.png its
+                       frame of the largest skin displacement
   tracking/            the tracker's results when INPUT was a video
   config.json          what was run (written last)
 
@@ -474,7 +475,9 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
     retarget = None
     if retarget_face is not None:
         task = prog.add_task(f"retargeting onto {retarget_face.face.name}", total=n)
-        retarget = write_retarget(folder, retarget_face, full_u, feats.fps,
+        # Static poses: of what the tissue saw, so a sequence fit's activation lag carries over.
+        shown = full_u if seq is None else _scatter(seq.activation, n)
+        retarget = write_retarget(folder, retarget_face, shown, feats.fps,
                                   min(512, feats.height), lambda: prog.advance(task))
     timings["video_s"] = time.perf_counter() - t
     truth = fio.read_truth(feats.clip_folder or (video.parent if video else None), n)
