@@ -404,8 +404,8 @@ def test_reported_std_is_the_posterior_of_the_fits_cost(jaw_observer):
     u = np.zeros((2, NFIT))
     u[:, 35] = [0.04, 0.09]
     pose = np.tile([0.02, -0.03, 0.01, 0.001, -0.002, 0.0], (2, 1))
-    seen = [eqx.filter_jit(observe)(obs, jnp.asarray(a), jnp.asarray(p))
-            for a, p in zip(u, pose, strict=True)]
+    observe_jit = eqx.filter_jit(observe)
+    seen = [observe_jit(obs, jnp.asarray(a), jnp.asarray(p)) for a, p in zip(u, pose, strict=True)]
     qs = [q for _, q in seen]
     rng = np.random.default_rng(3)
     uv = np.stack([np.asarray(f) for f, _ in seen]) + rng.normal(0, 0.05, (2, 25, 2))

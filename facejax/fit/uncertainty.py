@@ -112,11 +112,14 @@ def objective_information(settings: FitSettings, jac, uv_fit, target, weight, u,
         e2 = np.sum((np.asarray(uv_fit, np.float64) - np.asarray(target)) ** 2, axis=-1)
         w = w / np.sqrt(1.0 + e2 / settings.robust_px**2)
     a = fisher_information(jac, w)
-    prev = jnp.asarray(u_prev)
-    jr = np.asarray(jax.jacfwd(lambda v: prior_residual(settings, v, prev))(jnp.asarray(u)),
-                    np.float64)
+    jr = np.asarray(_prior_jacobian(settings, jnp.asarray(u), jnp.asarray(u_prev)), np.float64)
     a[:NFIT, :NFIT] += np.sum(weight) * jr.T @ jr
     return a if settings.pose == "joint" else a[:NFIT, :NFIT]
+
+
+@eqx.filter_jit
+def _prior_jacobian(settings: FitSettings, u, u_prev) -> jax.Array:
+    return jax.jacfwd(lambda v: prior_residual(settings, v, u_prev))(u)
 
 
 def bounded_std(mean, std, lo, hi) -> np.ndarray:
