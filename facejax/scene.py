@@ -8,6 +8,7 @@ looking along the frame's gaze. The head pose is folded into the camera
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -109,28 +110,29 @@ class FaceRenderer:
         meshes = [skin_mesh] + ([self.mouth] if self.mouth is not None else [])
         if eyes:
             meshes += self._eye_meshes((float(gaze[0]), float(gaze[1])))
-        if head_pose is None:
+        with self._posed(head_pose):
             return self.renderer.render(meshes)
-        from facejax.vision.camera import posed_camera
-
-        cam = self.renderer.camera
-        try:
-            self.renderer.camera = posed_camera(cam, *head_pose)
-            return self.renderer.render(meshes)
-        finally:
-            self.renderer.camera = cam
 
     def visible(self, skin: np.ndarray, points: np.ndarray, head_pose=None) -> np.ndarray:
         """(n,) bool: which face-frame points (n, 3) m, e.g. landmarks, the skin (nvert, 3)
         does not hide from the camera after ``head_pose`` (one depth render)."""
         from facejax.render import Mesh
+
+        with self._posed(head_pose):
+            return self.renderer.visible([Mesh(skin, self.face.faces)], points)
+
+    @contextlib.contextmanager
+    def _posed(self, head_pose):
+        """The renderer's camera with ``head_pose`` (rvec, tvec) folded in, for the block."""
+        if head_pose is None:
+            yield
+            return
         from facejax.vision.camera import posed_camera
 
         cam = self.renderer.camera
+        self.renderer.camera = posed_camera(cam, *head_pose)
         try:
-            if head_pose is not None:
-                self.renderer.camera = posed_camera(cam, *head_pose)
-            return self.renderer.visible([Mesh(skin, self.face.faces)], points)
+            yield
         finally:
             self.renderer.camera = cam
 

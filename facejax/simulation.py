@@ -136,7 +136,17 @@ def rollout_timeline(model: FaceModel, timeline: Timeline, fps: float,
 def static_pose(model: FaceModel, controls: np.ndarray, x0=None,
                 solver: EquilibriumSolver | None = None) -> np.ndarray:
     """(nvert, 3) m: the skin at static equilibrium for a (ncontrol,) control vector."""
+    return next(static_poses(model, np.asarray(controls)[None], x0, solver))
+
+
+def static_poses(model: FaceModel, controls: np.ndarray, x0=None,
+                 solver: EquilibriumSolver | None = None):
+    """Yields the skin (nvert, 3) m at static equilibrium for each control vector of
+    ``controls`` (nframe, ncontrol), each solve warm-started from the one before (the first
+    from the lattice ``x0``, default the rest)."""
     kwargs = {} if solver is None else {"solver": solver}
-    c = face_controls(model, jax.numpy.asarray(controls, model.rest.dtype))
-    st = equilibrium(model, c, x0=x0, **kwargs)
-    return np.asarray(skin_positions(model, st.x), np.float64)
+    x = x0
+    for u in controls:
+        c = face_controls(model, jax.numpy.asarray(u, model.rest.dtype))
+        x = equilibrium(model, c, x0=x, **kwargs).x
+        yield np.asarray(skin_positions(model, x), np.float64)

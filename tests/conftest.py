@@ -50,6 +50,7 @@ def pytest_collection_modifyitems(config, items):
     rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files stay whole
 
+
 # check_grads modes through the implicit solves: reverse mode linearises through their custom
 # JVP rules and transposes their linear solves, so it checks both against finite differences;
 # a forward check compiled a third program of each tight solve (~30-60 % of those tests' time).

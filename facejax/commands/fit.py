@@ -300,23 +300,17 @@ def write_retarget(folder: Path, b, full_u: np.ndarray, fps: float, size: int,
     in ``folder``: the controls ``full_u`` (nframe, ncontrol) on the face ``b`` (a
     :class:`~facejax.commands.face.Built`), each frame at its static equilibrium, warm-started
     from the one before. Returns the figures for the summary."""
-    import jax.numpy as jnp
-
     from facejax.commands.common import write_png
-    from facejax.controls import face_controls
     from facejax.face import skin_positions
-    from facejax.integrate import equilibrium
     from facejax.scene import FaceRenderer
+    from facejax.simulation import static_poses
     from facejax.vision.video import write_video
 
     renderer = FaceRenderer(b.face, size, size, supersample=1)
-    x, frames, disp = None, [], []
+    frames, disp = [], []
     rest = np.asarray(skin_positions(b.model, b.model.rest), np.float64)
     t = time.perf_counter()
-    for u in full_u:
-        x = equilibrium(b.model, face_controls(b.model, jnp.asarray(u, b.model.rest.dtype)),
-                        x0=x).x
-        skin = np.asarray(skin_positions(b.model, x), np.float64)
+    for skin in static_poses(b.model, full_u):
         if not np.all(np.isfinite(skin)):
             raise FacejaxError(f"retargeting onto {b.face.name}: the equilibrium of frame "
                                f"{len(frames)} is not finite")
@@ -380,12 +374,12 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
     method = args.method or "gradient"
     if method != "gradient" and not args.transducer:
         raise FacejaxError(f"--method {method} needs --transducer DIR (a trained transducer)")
-    retarget_face = None
-    if retarget_spec(args) is not None:  # a bad mesh fails here, before the fit
+    retarget, retarget_face = retarget_spec(args), None
+    if retarget is not None:  # a bad mesh fails here, before the fit
         from facejax.commands.face import build
 
         t = time.perf_counter()
-        retarget_face = build(retarget_spec(args))
+        retarget_face = build(retarget)
         timings["retarget_model_s"] = time.perf_counter() - t
     inp = Path(args.input)
     video = None
@@ -472,13 +466,13 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
     task = prog.add_task("writing resynthesis.mp4", total=n)
     write_resynthesis(folder / "resynthesis.mp4", b, obs, fit, _slice(feats, n), frames,
                       lambda: prog.advance(task))
-    retarget = None
+    retarget_figures = None
     if retarget_face is not None:
         task = prog.add_task(f"retargeting onto {retarget_face.face.name}", total=n)
         # Static poses: of what the tissue saw, so a sequence fit's activation lag carries over.
         shown = full_u if seq is None else _scatter(seq.activation, n)
-        retarget = write_retarget(folder, retarget_face, shown, feats.fps,
-                                  min(512, feats.height), lambda: prog.advance(task))
+        retarget_figures = write_retarget(folder, retarget_face, shown, feats.fps,
+                                          min(512, feats.height), lambda: prog.advance(task))
     timings["video_s"] = time.perf_counter() - t
     truth = fio.read_truth(feats.clip_folder or (video.parent if video else None), n)
     if seq is not None:
@@ -504,8 +498,8 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
                             else fit_errors(full_u, truth, n, "excitation")),
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
     }
-    if retarget is not None:
-        summary["retarget"] = {"spec": retarget_spec(args), **retarget}
+    if retarget_figures is not None:
+        summary["retarget"] = {"spec": retarget, **retarget_figures}
     if seq is not None:
         summary["mode"] = "sequence"
         summary["sequence"] = {
@@ -522,7 +516,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
     write_json(folder / "summary.json", summary)
     cfg = {"command": "fit", "input": str(inp), "method": method, "mode": mode,
            "settings": settings.__dict__, "face": spec, "max_frames": args.max_frames,
-           "retarget": retarget_spec(args), "versions": versions()}
+           "retarget": retarget, "versions": versions()}
     write_json(folder / "config.json", cfg)
     return summary
 
