@@ -6,7 +6,7 @@
 
 Trains the config's transducer (``[transducer]``; or uses ``--transducer`` / ``fit.transducer``,
 a trained folder), then on each condition — in_distribution, unseen_au_pairs, other_face,
-wide_pose, more_noise (:mod:`facejax.transducer.compare`) — scores the transducer, the gradient
+wide_pose, more_noise (:mod:`facejax.app.transducer_compare`) — scores the transducer, the gradient
 fit (``[fit]``, :func:`facejax.fit.frame.fit_frames`) and the hybrid (the transducer's
 prediction as the fit's initial guess) on ``compare.frames`` synthetic clip frames with ground
 truth, and the transducer alone on ``compare.samples`` more (the flags override the config's
@@ -35,11 +35,11 @@ def main(argv=None) -> int:
     warnings.filterwarnings("ignore", message=".*[Jj][Aa][Xx]opt.*")
     from rich.console import Console
 
+    from facejax.app.outputs import check_out, progress
+    from facejax.app.transducer_compare import compare_into
     from facejax.atomic import atomic_path, write_json, write_text
-    from facejax.commands.common import check_out, progress
     from facejax.config import apply_overrides, config_to_dict, dump_toml, load_config
     from facejax.errors import FacejaxError
-    from facejax.transducer.compare import compare_into
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, metavar="DIR")

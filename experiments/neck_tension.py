@@ -36,11 +36,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from facejax.app.commands.neck import build_model, load_config  # noqa: E402
 from facejax.atomic import atomic_path  # noqa: E402
 from facejax.errors import FacejaxError  # noqa: E402
 from facejax.neck import control as C  # noqa: E402
 from facejax.neck import dynamics as D  # noqa: E402
-from facejax.neck.cli import build_model, load_config  # noqa: E402
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "neck_tension.toml"
 DEFAULT_TONES = (0.0, 0.1, 0.2, 0.3, 0.4)

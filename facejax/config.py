@@ -73,7 +73,7 @@ default)::
     contact_stiffness_ratio = 50.0                  # skull-contact penalty / local column stiffness
     gravity = [0.0, -9.81, 0.0]                     # gravity in the face frame, m/s^2
 
-    # Time integration and the quasi-static solve (facejax.integrate).
+    # Time integration and the quasi-static solve (facejax.face.integrate).
     [integrator]
     kind = "implicit"                   # explicit, implicit (backward Euler) or reduced (subspace)
     substeps = 1                        # steps per frame (explicit: at least the stable count)
@@ -95,7 +95,7 @@ default)::
     tau_deact = 0.05    # deactivation time constant, s
     fmax_scale = 1.0    # multiplies every muscle's maximal force
 
-    # Pinhole camera on a sphere around the face (facejax.vision.camera.orbit_camera).
+    # Pinhole camera on a sphere around the face (facejax.render.camera.orbit_camera).
     [camera]
     width = 480                 # image width, px
     height = 480                # image height, px
@@ -175,7 +175,7 @@ default)::
     feature_noise_px = 0.5      # feature noise added to the samples, px
     # dataset = <none>          # existing .npz dataset to train on (none: generate)
 
-    # Transducer vs gradient vs hybrid (facejax.transducer.compare; the compare kind).
+    # Transducer vs gradient vs hybrid (facejax.app.transducer_compare; the compare kind).
     [compare]
     frames = 12     # fitted frames per condition
     clips = 1       # clips the fitted frames are drawn from, per condition
@@ -239,7 +239,7 @@ from facejax.errors import FacejaxError
 
 # Values the library's code uses; tests/test_config.py checks them against the code.
 DEFAULT_LEVEL = 1  # facejax.mesh.generic.DEFAULT_LEVEL
-MIN_LEVEL, MAX_LEVEL = 0, 3  # facejax.commands.face
+MIN_LEVEL, MAX_LEVEL = 0, 3  # facejax.app.commands.face
 EXPRESSIONS = ("neutral", "happiness", "sadness", "surprise", "fear", "anger", "disgust")
 FIT_SOLVERS = ("box_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs", "lbfgsb",
                "projected_gradient")
@@ -580,7 +580,7 @@ class FaceConfig(Section):
 
     def spec(self) -> dict:
         """``{"level": N}`` or ``{"mesh", "landmarks", "units"}`` as
-        :func:`facejax.commands.face.face_spec` returns (paths as written)."""
+        :func:`facejax.app.commands.face.face_spec` returns (paths as written)."""
         if self.mesh is None:
             return {"level": self.level}
         return {"mesh": self.mesh, "landmarks": self.landmarks, "units": self.units}
@@ -624,7 +624,7 @@ class TissueConfig(Section):
 
 @dataclasses.dataclass(frozen=True)
 class IntegratorConfig(Section):
-    """Time integration and the quasi-static solve (facejax.integrate)."""
+    """Time integration and the quasi-static solve (facejax.face.integrate)."""
 
     SECTION: ClassVar[str] = "integrator"
     kind: Literal["explicit", "implicit", "reduced"] = _f(
@@ -647,8 +647,8 @@ class IntegratorConfig(Section):
 
     def integrator(self, model, fps: float, on_progress=None):
         """``(integrator, substeps)`` for frames at ``fps`` of ``model``
-        (:func:`facejax.simulation.make_integrator`)."""
-        from facejax.simulation import make_integrator
+        (:func:`facejax.face.simulation.make_integrator`)."""
+        from facejax.face.simulation import make_integrator
 
         return make_integrator(model, self.kind, fps, self.substeps,
                                newton_steps=self.newton_steps, tol=self.tol,
@@ -658,8 +658,8 @@ class IntegratorConfig(Section):
                                on_progress=on_progress)
 
     def equilibrium_solver(self):
-        """The :class:`~facejax.integrate.EquilibriumSolver` of this section."""
-        from facejax.integrate import EquilibriumSolver
+        """The :class:`~facejax.face.integrate.EquilibriumSolver` of this section."""
+        from facejax.face.integrate import EquilibriumSolver
 
         return EquilibriumSolver(newton_steps=self.equilibrium_newton_steps,
                                  tol=self.equilibrium_tol, cg_rtol=self.equilibrium_cg_rtol,
@@ -681,7 +681,7 @@ class MusclesConfig(Section):
 
 @dataclasses.dataclass(frozen=True)
 class CameraConfig(Section):
-    """Pinhole camera on a sphere around the face (facejax.vision.camera.orbit_camera)."""
+    """Pinhole camera on a sphere around the face (facejax.render.camera.orbit_camera)."""
 
     SECTION: ClassVar[str] = "camera"
     width: int = _f(480, "image width, px", Interval(1, 16384))
@@ -697,8 +697,8 @@ class CameraConfig(Section):
                           path=True)
 
     def camera(self):
-        """The :class:`~facejax.vision.camera.Camera` (from ``file`` when it is given)."""
-        from facejax.vision import camera as C
+        """The :class:`~facejax.render.camera.Camera` (from ``file`` when it is given)."""
+        from facejax.render import camera as C
 
         if self.file is not None:
             p = Path(self.file)
@@ -857,13 +857,13 @@ class TransducerConfig(Section):
 
 
 COMPARE_CONDITIONS = ("in_distribution", "unseen_au_pairs", "other_face", "wide_pose",
-                      "more_noise")  # facejax.transducer.compare.CONDITIONS
+                      "more_noise")  # facejax.app.transducer_compare.CONDITIONS
 COMPARE_METHODS = ("transducer", "gradient", "hybrid")
 
 
 @dataclasses.dataclass(frozen=True)
 class CompareConfig(Section):
-    """Transducer vs gradient vs hybrid (facejax.transducer.compare; the compare kind)."""
+    """Transducer vs gradient vs hybrid (facejax.app.transducer_compare; the compare kind)."""
 
     SECTION: ClassVar[str] = "compare"
     frames: int = _f(12, "fitted frames per condition", Interval(1, 10**6))
@@ -884,8 +884,8 @@ class CompareConfig(Section):
             self._bad("methods", "at least one method")
 
     def settings(self):
-        """The :class:`~facejax.transducer.compare.CompareSettings` of this section."""
-        from facejax.transducer.compare import CompareSettings
+        """The :class:`~facejax.app.transducer_compare.CompareSettings` of this section."""
+        from facejax.app.transducer_compare import CompareSettings
 
         return CompareSettings(frames=self.frames, clips=self.clips, samples=self.samples,
                                steps=self.steps, conditions=self.conditions,
@@ -914,7 +914,8 @@ class NeckConfig(Section):
     maxiter: int = _f(60, "fit: iterations of the dynamic refinement", Interval(0, 10**6))
 
     def as_dict(self) -> dict:
-        """The dict :func:`facejax.neck.cli.load_config` returns (``target`` a list or None)."""
+        """The dict :func:`facejax.app.commands.neck.load_config` returns (``target`` a list or
+        None)."""
         d = dataclasses.asdict(self)
         d["target"] = None if self.target is None else list(self.target)
         return d

@@ -60,8 +60,8 @@ def save(fig, name):
 
 # %%
 from facejax.mesh import generic_face  # noqa: E402
-from facejax.scene import FaceRenderer  # noqa: E402
-from facejax.vision.camera import project  # noqa: E402
+from facejax.render.camera import project  # noqa: E402
+from facejax.render.scene import FaceRenderer  # noqa: E402
 
 face = generic_face(LEVEL)
 print(f"{face.name}: {face.nvert} vertices, {face.nface} triangles, {len(face.landmarks)} "
@@ -93,7 +93,7 @@ save(fig, "mesh_landmarks.png")
 # follows the anatomy: thin over the forehead and nose, thick in the cheeks.
 
 # %%
-from facejax.face import build_face_model  # noqa: E402
+from facejax.face.model import build_face_model  # noqa: E402
 from facejax.tissue.lattice import LAYER_NAMES, TissueParams, build_lattice  # noqa: E402
 
 params = TissueParams()
@@ -158,9 +158,9 @@ print("muscles:", ", ".join(mus.names))
 # the colour map shows how far the skin moved from the neutral rest state.
 
 # %%
-from facejax.expressions import expression_controls  # noqa: E402
-from facejax.integrate import EquilibriumSolver  # noqa: E402
-from facejax.simulation import static_pose  # noqa: E402
+from facejax.face.expressions import expression_controls  # noqa: E402
+from facejax.face.integrate import EquilibriumSolver  # noqa: E402
+from facejax.face.simulation import static_pose  # noqa: E402
 
 names = ["happiness"] if SMALL else ["happiness", "sadness", "surprise", "fear", "anger",
                                      "disgust"]

@@ -53,10 +53,10 @@ set_xla_cpu_flags()  # before jax is imported
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from facejax.commands.face import build  # noqa: E402
-from facejax.commands.fit import observer_for  # noqa: E402
-from facejax.commands.synth import simulate_clip, write_clip_folder  # noqa: E402
-from facejax.expressions import timeline_from_dict  # noqa: E402
+from facejax.app.commands.face import build  # noqa: E402
+from facejax.app.commands.fit import observer_for  # noqa: E402
+from facejax.app.commands.synth import simulate_clip, write_clip_folder  # noqa: E402
+from facejax.face.expressions import timeline_from_dict  # noqa: E402
 from facejax.fit.frame import FitSettings, fit_frames  # noqa: E402
 from facejax.fit.io import read_features, read_truth  # noqa: E402
 from facejax.fit.observe import FIT_CONTROLS  # noqa: E402

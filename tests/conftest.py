@@ -87,8 +87,8 @@ def _jaw_patch(n: int = 5, nmode: int = 4, seed: int = 0):
 
     import jax.numpy as jnp
 
-    from facejax import reduced as R
-    from facejax.face import build_face_model
+    from facejax.face import reduced as R
+    from facejax.face.model import build_face_model
 
     face = _patch_face(n)
     face = dataclasses.replace(face, mandible=(face.vertices[:, 1] < 0).astype(float))
@@ -106,7 +106,7 @@ def _jaw_patch_observer():
     import jax.numpy as jnp
 
     from facejax.fit.observe import Observer
-    from facejax.vision.camera import Camera
+    from facejax.render.camera import Camera
 
     _, model, rb = _jaw_patch()
     cam = Camera(2000.0, 2000.0, 127.5, 127.5, np.eye(3), [0.0, 0.0, 0.3], 256, 256)

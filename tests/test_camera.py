@@ -10,7 +10,7 @@ import pytest
 from jax.test_util import check_grads
 
 from facejax.errors import FacejaxError
-from facejax.vision.camera import (
+from facejax.render.camera import (
     Camera,
     apply_pose,
     camera_from_json,

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from facejax.cli import main
+from facejax.app.cli import main
 
 INFO_KEYS = ("surface_vertices", "nodes", "free_nodes", "springs", "elements", "layers",
              "layer_names", "total_mass_kg", "stable_dt_s", "landmarks", "level", "triangles",
@@ -45,7 +45,7 @@ def test_info_json_has_the_figures(capsys):
 
     from rich.console import Console
 
-    from facejax.commands.face import figures_table
+    from facejax.app.commands.face import figures_table
 
     console = Console(record=True, width=100)
     console.print(figures_table(fig, "face"))
@@ -119,7 +119,7 @@ def _one_line_error(capsys, argv, *needles):
 def test_an_unexpected_error_is_one_line_and_keeps_its_traceback(capsys, monkeypatch):
     """A bug (not bad input) still ends in one line and exit 1, naming a file that holds the
     traceback; FACEJAX_DEBUG=1 raises it instead."""
-    from facejax.commands import face
+    from facejax.app.commands import face
 
     def broken(args):
         raise ZeroDivisionError("a bug\nsecond line")
@@ -173,7 +173,7 @@ def test_help_exits_0(argv, capsys):
 
 
 def test_help_in_a_subprocess():
-    r = subprocess.run([sys.executable, "-m", "facejax.cli", "--help"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "facejax.app.cli", "--help"], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "info" in r.stdout and "demo" in r.stdout

@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import facejax.config as C
-from facejax.cli import main
+from facejax.app.cli import main
 from facejax.errors import FacejaxError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,14 +35,14 @@ def write(tmp_path, name: str, text: str) -> Path:
 
 
 def test_defaults_match_the_code():
-    from facejax.commands import face as face_cmd
+    from facejax.app.commands import face as face_cmd
+    from facejax.app.transducer_compare import CONDITIONS, CompareSettings
+    from facejax.face.integrate import INTEGRATORS, EquilibriumSolver, ImplicitEuler
+    from facejax.face.simulation import make_integrator
     from facejax.fit.frame import FitSettings
-    from facejax.integrate import INTEGRATORS, EquilibriumSolver, ImplicitEuler
     from facejax.mesh import DEFAULT_LEVEL
-    from facejax.simulation import make_integrator
+    from facejax.render import camera as cam
     from facejax.tissue.lattice import TissueParams
-    from facejax.transducer.compare import CONDITIONS, CompareSettings
-    from facejax.vision import camera as cam
     from facejax.vision.track import DEFAULT_SKIN_POINTS, TrackerSettings
 
     cfg = C.Config()
@@ -68,7 +68,7 @@ def test_defaults_match_the_code():
     for k in ("fx", "fy", "cx", "cy", "R", "t"):
         assert float(abs(getattr(a, k) - getattr(b, k)).max()) == 0.0, k
     # Demo options: --fps, --duration, --size.
-    from facejax.cli import build_parser
+    from facejax.app.cli import build_parser
 
     demo = build_parser().parse_args(["demo"])
     assert (demo.fps, demo.duration) == (cfg.video.fps, cfg.video.duration)
@@ -76,7 +76,7 @@ def test_defaults_match_the_code():
 
 
 def test_facejax_neck_reads_the_shared_schema():
-    from facejax.neck import cli as neck_cli
+    from facejax.app.commands import neck as neck_cli
 
     fields = {f.name: f.default for f in dataclasses.fields(C.NeckConfig)}
     assert neck_cli.load_config(None) == fields
@@ -106,8 +106,8 @@ def test_module_docstring_is_the_reference():
 
 
 def test_no_jax_import():
-    code = ("import sys; import facejax.config, facejax.commands.config; "
-            "from facejax.cli import main; main(['config', 'show', '--plain']); "
+    code = ("import sys; import facejax.config, facejax.app.commands.config; "
+            "from facejax.app.cli import main; main(['config', 'show', '--plain']); "
             "assert not [m for m in sys.modules if m == 'jax' or m.startswith('jax.')]")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr

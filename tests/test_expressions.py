@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from facejax.cli import main
-from facejax.controls import CONTROL_NAMES, JAW_OPEN_MAX, control_bounds
+from facejax.app.cli import main
 from facejax.errors import FacejaxError
-from facejax.expressions import (
+from facejax.face.controls import CONTROL_NAMES, JAW_OPEN_MAX, control_bounds
+from facejax.face.expressions import (
     BASIC_EXPRESSIONS,
     EXPRESSIONS,
     au_controls,

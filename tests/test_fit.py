@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from facejax import reduced as R
 from facejax.errors import FacejaxError
-from facejax.face import Controls, build_face_model
-from facejax.integrate import EquilibriumSolver, equilibrium
+from facejax.face import reduced as R
+from facejax.face.integrate import EquilibriumSolver, equilibrium
+from facejax.face.model import Controls, build_face_model
 
 
 @pytest.fixture(scope="module")
@@ -146,7 +146,7 @@ def test_uncarry_inverts_carry_with_jaw_and_lids():
     pose = jnp.asarray([0.3, 0.7, 0.2])
     back = R.uncarry(model, R.carry(model, y, pose), pose)
     assert float(jnp.max(jnp.abs(back - y))) < 1e-12
-    from facejax.face import kinematic_guess
+    from facejax.face.model import kinematic_guess
 
     c = Controls.zeros(model).replace(jaw=0.3, eyelid=[0.7, 0.2])
     assert np.allclose(R.carry(model, model.rest, pose), kinematic_guess(model, c), atol=1e-12)
@@ -157,7 +157,7 @@ def test_uncarry_inverts_carry_with_jaw_and_lids():
 
 def _features_folder(tmp_path, n=70, frames=2, scheme="ibug68+skin", conf=0.9, nan=False,
                      camera_size=(512, 512)):
-    from facejax.vision.camera import camera_to_json, frontal_camera
+    from facejax.render.camera import camera_to_json, frontal_camera
 
     d = tmp_path / "feat"
     d.mkdir()
@@ -218,7 +218,7 @@ def test_fit_command_reports_a_missing_input(tmp_path):
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "facejax.cli", "fit", str(tmp_path / "none.mp4"),
+    r = subprocess.run([sys.executable, "-m", "facejax.app.cli", "fit", str(tmp_path / "none.mp4"),
                         "--out", str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode != 0
     assert "none.mp4" in r.stderr and "Traceback" not in r.stderr
@@ -237,7 +237,7 @@ def test_fit_command_reports_a_missing_input(tmp_path):
 ])
 def test_fit_command_refuses_a_bad_retarget_face_before_any_work(tmp_path, capsys, extra,
                                                                  needles):
-    from facejax.cli import main
+    from facejax.app.cli import main
 
     feats = tmp_path / "features.csv"
     feats.write_text("frame,landmark,u,v,confidence\n")
@@ -262,9 +262,9 @@ def test_retarget_plays_recovered_controls_on_an_imported_face(tmp_path):
 
     import cv2
 
-    from facejax.commands.face import build
-    from facejax.commands.fit import write_retarget
-    from facejax.controls import CONTROL_NAMES
+    from facejax.app.commands.face import build
+    from facejax.app.commands.fit import write_retarget
+    from facejax.face.controls import CONTROL_NAMES
     from facejax.mesh import generic_face
     from facejax.mesh.io import save_face
 
@@ -287,8 +287,8 @@ def test_retarget_plays_recovered_controls_on_an_imported_face(tmp_path):
 
 
 def test_au_intensities_recover_an_action_unit():
-    from facejax.commands.fit import au_intensities
-    from facejax.expressions import au_controls
+    from facejax.app.commands.fit import au_intensities
+    from facejax.face.expressions import au_controls
     from facejax.fit.observe import FIT_INDEX
 
     u = au_controls({"AU12": 0.6, "AU1": 0.3})[FIT_INDEX]
@@ -447,8 +447,8 @@ def test_reported_std_is_the_posterior_of_the_fits_cost(jaw_observer):
 def test_inverse_demo_synthesizes_tracks_and_fits_a_clip(tmp_path):
     """The demo's main job end to end: synth -> track -> fit, with the outputs of `facejax fit`
     and errors against the hidden truth (minutes: it builds the level-0 reduced basis)."""
-    from facejax.commands.common import NullProgress
-    from facejax.commands.fit import inverse_demo
+    from facejax.app.commands.fit import inverse_demo
+    from facejax.app.outputs import NullProgress
 
     s = inverse_demo(tmp_path, NullProgress(), size=256, max_steps=15)
     fit = tmp_path / "fit"
@@ -469,7 +469,7 @@ def small_observer():
     """Level 0 in float64 with a 6-mode basis (random smooth modes about the rest lattice)."""
     from facejax.fit.observe import Observer
     from facejax.mesh import generic_face
-    from facejax.scene import framing_camera
+    from facejax.render.scene import framing_camera
 
     face = generic_face(0)
     model = build_face_model(face, dtype=np.float64)
@@ -552,7 +552,7 @@ def test_frame_cost_pose_gradient_matches_finite_differences_on_the_patch(patch_
 
     from facejax.fit.frame import FitSettings, FrameData, residual_vector
     from facejax.fit.observe import NFIT, Observer, with_window
-    from facejax.vision.camera import frontal_camera
+    from facejax.render.camera import frontal_camera
 
     rb, _ = _patch_basis(patch_model)
     obs = Observer(patch_model, rb, frontal_camera(256, 256), jnp.arange(patch_model.nvert),
@@ -584,7 +584,7 @@ def test_reweighted_robust_residual_has_the_robust_costs_gradient(patch_model):
     minimises, so the steps descend the cost that is reported."""
     from facejax.fit.frame import FitSettings, FrameData, residual_at
     from facejax.fit.observe import NFIT, Observer
-    from facejax.vision.camera import frontal_camera
+    from facejax.render.camera import frontal_camera
 
     rb, _ = _patch_basis(patch_model)
     obs = Observer(patch_model, rb, frontal_camera(256, 256), jnp.arange(patch_model.nvert),

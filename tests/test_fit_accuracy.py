@@ -9,14 +9,14 @@ identify (where the fit's own standard deviation is at most 0.2).
 import numpy as np
 import pytest
 
-from facejax.commands.common import NullProgress
+from facejax.app.outputs import NullProgress
 
 AUS = ("AU1", "AU2", "AU4", "AU6", "AU9", "AU10", "AU12", "AU14", "AU15", "AU17", "AU20", "AU26")
 
 
 def _timeline(seed: int, onset: float = 0.3, fps: float = 10.0, duration: float = 0.5):
     """Neutral, then a random mixture of three action units reached at ``onset`` and held."""
-    from facejax.expressions import timeline_from_dict
+    from facejax.face.expressions import timeline_from_dict
 
     rng = np.random.default_rng(seed)
     aus = {str(a): float(rng.uniform(0.4, 0.9)) for a in rng.choice(AUS, 3, replace=False)}
@@ -27,8 +27,8 @@ def _timeline(seed: int, onset: float = 0.3, fps: float = 10.0, duration: float 
 
 
 def _clip(folder, seed, size=384, **kw):
-    from facejax.commands.face import build
-    from facejax.commands.synth import simulate_clip, write_clip_folder
+    from facejax.app.commands.face import build
+    from facejax.app.commands.synth import simulate_clip, write_clip_folder
 
     tl = _timeline(seed, **kw)
     b = build({"level": 0})
@@ -39,7 +39,7 @@ def _clip(folder, seed, size=384, **kw):
 
 
 def _fit(features, settings=None):
-    from facejax.commands.fit import observer_for
+    from facejax.app.commands.fit import observer_for
     from facejax.fit.frame import FitSettings, fit_frames
     from facejax.fit.observe import with_window
     from facejax.fit.uncertainty import frame_std, identifiability
@@ -57,8 +57,8 @@ def _activation_rmse(u, truth, std):
     """RMSE of the muscle activations over the frames and muscles that the fit's standard
     deviations ``std`` (nframe, NFIT) call identifiable (σ <= STD_LIMIT), as `facejax fit`
     reports it (``rmse_activation_identifiable``)."""
-    from facejax.commands.fit import fit_errors
-    from facejax.controls import CONTROL_NAMES
+    from facejax.app.commands.fit import fit_errors
+    from facejax.face.controls import CONTROL_NAMES
     from facejax.fit.observe import FIT_INDEX
 
     u_full = np.zeros((len(u), len(CONTROL_NAMES)))
@@ -159,7 +159,7 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
 def test_tracked_video_features_recover_activations(tmp_path, seed):
     """Features tracked from the rendered video: activation RMSE <= 0.06 (the points are
     fitted as what the tracker measures, the window-weighted average of the skin's motion)."""
-    from facejax.commands.fit import _track_video
+    from facejax.app.commands.fit import _track_video
     from facejax.fit.io import read_truth
 
     folder = _clip(tmp_path / "clip", seed=seed)
@@ -173,7 +173,7 @@ def test_tracked_video_features_recover_activations(tmp_path, seed):
 def test_sequence_fit_is_at_least_as_accurate_on_fast_onsets(tmp_path):
     """A 0.1 s onset at 10 fps: the tissue and activation dynamics lag the excitation, which
     only the sequence fit models. Scored against the excitations (the controls)."""
-    from facejax.controls import CONTROL_NAMES
+    from facejax.face.controls import CONTROL_NAMES
     from facejax.fit.io import read_features, read_truth
     from facejax.fit.observe import FIT_INDEX
     from facejax.fit.sequence import fit_sequence

@@ -7,15 +7,15 @@ import pytest
 from conftest import REVERSE_THROUGH_SOLVES
 from jax.test_util import check_grads
 
-from facejax.controls import CONTROL_NAMES, face_controls
-from facejax.face import (
+from facejax.face.controls import CONTROL_NAMES, face_controls
+from facejax.face.integrate import EquilibriumSolver, ImplicitEuler, equilibrium, simulate
+from facejax.face.model import (
     Controls,
     build_face_model,
     kinematic_guess,
     potential_energy,
     rotate_about_axis,
 )
-from facejax.integrate import EquilibriumSolver, ImplicitEuler, equilibrium, simulate
 from facejax.mesh.generic import generic_face
 from facejax.muscles import hill
 from facejax.muscles.anatomy import MUSCLE_NAMES, place_muscles

@@ -8,12 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from facejax.cli import main
+from facejax.app.cli import main
+from facejax.app.commands.neck import load_config
 from facejax.errors import FacejaxError
 from facejax.neck import control as C
 from facejax.neck import dynamics as D
 from facejax.neck import inverse as I
-from facejax.neck.cli import load_config
 
 jax.config.update("jax_enable_x64", True)  # harmless if conftest already did it
 

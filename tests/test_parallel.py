@@ -22,8 +22,8 @@ SCRIPT = textwrap.dedent("""
     import jax.numpy as jnp
     import numpy as np
     from conftest import _patch_face
-    from facejax.face import Controls, build_face_model
-    from facejax.integrate import EquilibriumSolver, equilibrium
+    from facejax.face.model import Controls, build_face_model
+    from facejax.face.integrate import EquilibriumSolver, equilibrium
     from facejax.parallel import batch_mesh, padded_size, sharded_vmap
 
     assert jax.device_count() == 4, jax.devices()
@@ -43,7 +43,7 @@ SCRIPT = textwrap.dedent("""
     rng = np.random.default_rng(0)
     x0 = np.asarray(rest(0.0, model))
     xs = x0 + 1e-4 * rng.standard_normal((5, *x0.shape))
-    from facejax.face import conservative_force
+    from facejax.face.model import conservative_force
     def grad_e(x, model):
         return conservative_force(model, x, base)
     g1 = sharded_vmap(grad_e, xs, model, in_axes=(0, None))

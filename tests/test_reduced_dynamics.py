@@ -1,4 +1,4 @@
-"""Backward Euler in the reduced subspace (facejax.reduced_dynamics) against the full step,
+"""Backward Euler in the reduced subspace (facejax.face.reduced_dynamics) against the full step,
 its rest state and static limit, and its gradients."""
 
 import jax.numpy as jnp
@@ -8,10 +8,10 @@ from conftest import REVERSE_THROUGH_SOLVES
 from jax.test_util import check_grads
 from test_fit import _load, _patch_basis
 
-from facejax import reduced as R
-from facejax.face import Controls, FaceState, build_face_model
-from facejax.integrate import ImplicitEuler, constant_controls, simulate
-from facejax.reduced_dynamics import reduced_integrator
+from facejax.face import reduced as R
+from facejax.face.integrate import ImplicitEuler, constant_controls, simulate
+from facejax.face.model import Controls, FaceState, build_face_model
+from facejax.face.reduced_dynamics import reduced_integrator
 
 FRAME = 1 / 30
 
@@ -92,8 +92,8 @@ def test_reduced_step_turns_its_modes_with_the_jaw():
     and the tissue in motion (so the pulled-back inertial term turns the right way)."""
     from conftest import _jaw_patch
 
-    from facejax.face import potential_energy
-    from facejax.reduced_dynamics import lattice, step_energy
+    from facejax.face.model import potential_energy
+    from facejax.face.reduced_dynamics import lattice, step_energy
 
     _, model, rb = _jaw_patch()
     rng = np.random.default_rng(1)

@@ -5,7 +5,8 @@ import pytest
 import trimesh
 
 from facejax.errors import FacejaxError
-from facejax.render import (
+from facejax.render.camera import Camera, frontal_camera, look_at, project
+from facejax.render.raster import (
     Light,
     Mesh,
     Renderer,
@@ -15,7 +16,6 @@ from facejax.render import (
     rasterize,
     sample_texture,
 )
-from facejax.vision.camera import Camera, frontal_camera, look_at, project
 
 TARGET = np.array([0.0, 0.0, 0.08])  # what frontal_camera looks at, 0.6 m away
 RADIUS_RTOL = 0.01  # projected sphere radius from the pixel count (tessellation + pixel grid)
@@ -350,7 +350,7 @@ def test_view_pose_turns_the_head_about_its_centre():
     import cv2
 
     from facejax.mesh import generic_face
-    from facejax.scene import FaceRenderer, view_pose
+    from facejax.render.scene import FaceRenderer, view_pose
 
     face = generic_face(0)
     r = FaceRenderer(face, 256, 256, supersample=1)

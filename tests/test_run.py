@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from facejax import config as C
-from facejax import experiments as X
-from facejax.cli import main
+from facejax.app import experiments as X
+from facejax.app.cli import main
 from facejax.errors import FacejaxError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -293,7 +293,7 @@ def test_face_kinds_end_to_end(tmp_path):
 KILL_SCRIPT = """
 import sys, time
 from pathlib import Path
-from facejax import experiments as X
+from facejax.app import experiments as X
 from facejax.config import load_config
 
 def kind(cfg, out, progress):

@@ -13,10 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from facejax.face import _hinge, rotate_about_axis
+from facejax.face.model import _hinge, rotate_about_axis
+from facejax.render.camera import Camera, posed_camera, project
 from facejax.vision import headpose as hp
 from facejax.vision import shape as sh
-from facejax.vision.camera import Camera, posed_camera, project
 
 
 @pytest.fixture(scope="module")

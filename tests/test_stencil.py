@@ -9,7 +9,7 @@ import pytest
 
 from facejax.fit.stencil import window_stencil
 from facejax.mesh import generic_face
-from facejax.vision.camera import frontal_camera, project
+from facejax.render.camera import frontal_camera, project
 
 SIGMA_PX = 5.25  # the default tracker's (window 21 / 4)
 

@@ -7,12 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from facejax import reduced as R
-from facejax.controls import CONTROL_NAMES, face_controls
-from facejax.face import bone_pose, build_face_model
+from facejax.face import reduced as R
+from facejax.face.controls import CONTROL_NAMES, face_controls
+from facejax.face.model import bone_pose, build_face_model
 from facejax.fit.observe import FIT_INDEX, NFIT, Observer, equilibrium_q, linearization
 from facejax.mesh.generic import generic_face
-from facejax.scene import framing_camera
+from facejax.render.scene import framing_camera
 from facejax.tissue import forces as tf
 
 
@@ -88,9 +88,9 @@ def test_block_sparse_hessians_match_autodiff(model):
     """The assembled lattice Hessians (the implicit solvers' CG operators) against autodiff's
     Hessian–vector products: of Π with muscles, jaw, lids and contact active, and of backward
     Euler's incremental potential (mass, damping with frozen directions)."""
-    from facejax.face import FaceState
-    from facejax.integrate import _incremental_potential
-    from facejax.stiffness import incremental_hessian, potential_hessian
+    from facejax.face.integrate import _incremental_potential
+    from facejax.face.model import FaceState
+    from facejax.face.stiffness import incremental_hessian, potential_hessian
     from facejax.tissue.sparse import block_matvec
 
     rb = _random_basis(model, 5, 0)

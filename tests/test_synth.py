@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facejax.commands import synth as S
-from facejax.controls import CONTROL_NAMES
+from facejax.app.commands import synth as S
 from facejax.errors import FacejaxError
+from facejax.face.controls import CONTROL_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMELINE = ROOT / "configs" / "timelines" / "smile_to_surprise.toml"
@@ -45,7 +45,7 @@ TRUTH = ["activations.csv", "head_pose.csv", "landmarks2d.csv", "landmarks3d.csv
 
 
 def _main(argv, capsys):
-    from facejax.cli import main
+    from facejax.app.cli import main
 
     rc = main(argv)
     cap = capsys.readouterr()
@@ -62,7 +62,7 @@ class Synth:
 
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
-    from facejax.cli import main
+    from facejax.app.cli import main
 
     root = tmp_path_factory.mktemp("synth")
     kept = {}
@@ -155,7 +155,7 @@ def test_folder_is_complete(synth):
     mp4, fps = read_video(base / "video.mp4")
     mkv, _ = read_video(base / "video.mkv")
     assert mp4.shape == mkv.shape == (n, SIZE, SIZE, 3) and fps == pytest.approx(FPS)
-    from facejax.scene import FaceRenderer
+    from facejax.render.scene import FaceRenderer
 
     f0 = S.render_frames(FaceRenderer(face, SIZE, SIZE), clip.controls[:1], clip.skin[:1],
                          np.zeros((1, 6)))[0]
@@ -164,7 +164,7 @@ def test_folder_is_complete(synth):
 
 
 def test_landmarks2d_is_the_projection_of_landmarks3d(synth):
-    from facejax.vision.camera import posed_camera, project
+    from facejax.render.camera import posed_camera, project
 
     turn = synth.folders["turn"]
     uv, poses, cam = _truth(turn)
@@ -214,7 +214,7 @@ def test_head_motions_are_smooth_and_bounded():
 
 
 def test_lights():
-    from facejax.render import Light
+    from facejax.render.raster import Light
 
     assert S.make_light() == Light()
     front = S.make_light("frontal", azimuth=0.0, elevation=0.0)
@@ -281,7 +281,7 @@ def test_bad_timelines_and_out(tmp_path, capsys):
 def test_failure_while_writing_leaves_no_folder(tmp_path, capsys, monkeypatch, synth):
     """A failure after the rollout (here: in the middle of writing) leaves neither --out nor a
     temporary folder behind; an earlier results folder at --out survives untouched."""
-    import facejax.commands.face as F
+    import facejax.app.commands.face as F
 
     monkeypatch.setattr(F, "build", lambda spec: synth.built)
     monkeypatch.setattr(S, "simulate_clip", lambda *a, **kw: synth.clip)
@@ -318,7 +318,7 @@ def _one_line_error(argv, capsys, match):
 def _track(synth, name, video="video.mkv", frame0_shape=True, shape_prior=True):
     """Track a clip folder's video with the clip's camera and points (and the face model's
     shape space, as ``facejax track`` does by default); returns the figures."""
-    from facejax.reduced import load_or_build_basis
+    from facejax.face.reduced import load_or_build_basis
     from facejax.vision import headpose as hp
     from facejax.vision import track as T
     from facejax.vision import tracks_io as io

@@ -9,17 +9,7 @@ from conftest import REVERSE_THROUGH_SOLVES
 from jax.test_util import check_grads
 
 from facejax.errors import FacejaxError
-from facejax.face import (
-    Controls,
-    FaceModel,
-    FaceState,
-    build_face_model,
-    conservative_force,
-    kinetic_energy,
-    potential_energy,
-    tissue_energy,
-)
-from facejax.integrate import (
+from facejax.face.integrate import (
     EquilibriumSolver,
     ExplicitEuler,
     ImplicitEuler,
@@ -28,6 +18,16 @@ from facejax.integrate import (
     equilibrium,
     simulate,
     stable_time_step,
+)
+from facejax.face.model import (
+    Controls,
+    FaceModel,
+    FaceState,
+    build_face_model,
+    conservative_force,
+    kinetic_energy,
+    potential_energy,
+    tissue_energy,
 )
 from facejax.muscles.facial import no_muscles
 from facejax.tissue import forces as tf
@@ -133,7 +133,7 @@ def test_fused_tissue_forces_equal_autodiff_and_the_viscous_forces(patch_face, m
     orientations (a mirrored face flips ``prism_sign``)."""
     import dataclasses
 
-    from facejax.face import damping_force, total_force
+    from facejax.face.model import damping_force, total_force
 
     face = patch_face
     if mirror:
@@ -263,7 +263,7 @@ def test_rest_state_stays_at_rest(model):
 
 
 def test_strong_push_never_enters_the_skull(model):
-    from facejax.face import bone_pose
+    from facejax.face.model import bone_pose
     from facejax.tissue.forces import skull_contact_gap
 
     m = model

@@ -18,14 +18,14 @@ import numpy as np
 import pytest
 
 from facejax.errors import FacejaxError
-from facejax.eyes import eye_meshes
+from facejax.face.eyes import eye_meshes
 from facejax.mesh import generic_face
 from facejax.mesh.landmarks import boundary_loops
-from facejax.render import Mesh, Renderer
+from facejax.render.camera import camera_to_json, frontal_camera, posed_camera, project
+from facejax.render.raster import Mesh, Renderer
 from facejax.vision import headpose as hp
 from facejax.vision import track as T
 from facejax.vision import tracks_io as io
-from facejax.vision.camera import camera_to_json, frontal_camera, posed_camera, project
 from facejax.vision.detect import detect_face, detect_faces, require_face
 from facejax.vision.video import read_video, write_video
 
@@ -534,7 +534,7 @@ def test_bad_imported_tracks(tmp_path, face):
 
 
 def _run(argv, capsys):
-    from facejax.cli import main
+    from facejax.app.cli import main
 
     rc = main(argv)
     cap = capsys.readouterr()

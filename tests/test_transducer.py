@@ -19,10 +19,10 @@ NPOINT = 24
 
 @pytest.fixture(scope="module")
 def obs():
-    import facejax.reduced as R
-    from facejax.commands.face import build
+    import facejax.face.reduced as R
+    from facejax.app.commands.face import build
     from facejax.fit.observe import Observer
-    from facejax.vision.camera import orbit_camera
+    from facejax.render.camera import orbit_camera
     from facejax.vision.track import default_landmark_vertices
 
     b = build({"level": 0})
@@ -311,7 +311,7 @@ def test_train_transducer_on_a_tiny_dataset(obs, ref, tmp_path):
 
 
 def test_cli_bad_input_is_one_line(tmp_path, capsys):
-    from facejax.cli import main
+    from facejax.app.cli import main
 
     assert main(["transducer", "train", "--config", str(tmp_path / "none.toml"), "--out",
                  str(tmp_path / "o")]) == 2

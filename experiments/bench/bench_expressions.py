@@ -41,11 +41,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
 
-    from facejax.expressions import expression_timeline
-    from facejax.face import build_face_model
+    from facejax.face.expressions import expression_timeline
+    from facejax.face.model import build_face_model
+    from facejax.face.simulation import make_integrator, neutral_state, rollout_timeline
     from facejax.mesh.generic import DEFAULT_LEVEL, generic_face
-    from facejax.scene import FaceRenderer
-    from facejax.simulation import make_integrator, neutral_state, rollout_timeline
+    from facejax.render.scene import FaceRenderer
 
     level = DEFAULT_LEVEL if args.level is None else args.level
     face = generic_face(level)

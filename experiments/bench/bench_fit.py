@@ -41,8 +41,8 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     from scipy.optimize import minimize
 
-    from facejax.commands.fit import observer_for
-    from facejax.expressions import expression_controls
+    from facejax.app.commands.fit import observer_for
+    from facejax.face.expressions import expression_controls
     from facejax.fit.frame import FitSettings, FrameData, fit_frames, residual_vector
     from facejax.fit.observe import (
         FIT_INDEX,
@@ -53,7 +53,7 @@ def main(argv=None) -> int:
         observe,
     )
     from facejax.mesh import generic_face
-    from facejax.scene import framing_camera
+    from facejax.render.scene import framing_camera
     from facejax.vision.track import default_landmark_vertices
 
     face = generic_face(args.level)

@@ -32,8 +32,8 @@ import cv2
 import numpy as np
 
 from facejax.atomic import write_json
-from facejax.render import Mesh, Renderer, _shade
-from facejax.vision.camera import frontal_camera
+from facejax.render.camera import frontal_camera
+from facejax.render.raster import Mesh, Renderer, _shade
 
 WIDTH = HEIGHT = 512
 

@@ -56,9 +56,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy_tissue import NumpyTissue  # noqa: E402
 
-from facejax import integrate as I  # noqa: E402
 from facejax.atomic import write_json  # noqa: E402
-from facejax.face import Controls, FaceState, build_face_model, total_force  # noqa: E402
+from facejax.face import integrate as I  # noqa: E402
+from facejax.face.model import Controls, FaceState, build_face_model, total_force  # noqa: E402
 from facejax.mesh import DEFAULT_LEVEL, generic_face  # noqa: E402
 from facejax.tissue.lattice import build_lattice  # noqa: E402
 

@@ -40,13 +40,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from facejax.app.commands.face import build_with_basis
 from facejax.atomic import write_json
-from facejax.commands.face import build_with_basis
-from facejax.eyes import eye_meshes
+from facejax.face.eyes import eye_meshes
 from facejax.mesh import generic_face
-from facejax.render import Mesh, Renderer
+from facejax.render.camera import frontal_camera, posed_camera, project
+from facejax.render.raster import Mesh, Renderer
 from facejax.vision import track as T
-from facejax.vision.camera import frontal_camera, posed_camera, project
 from facejax.vision.headpose import rotation_error_deg
 from facejax.vision.shape import shape_model
 from facejax.vision.video import iter_video, read_video, write_video

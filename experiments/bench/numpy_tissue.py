@@ -1,7 +1,7 @@
 """Plain-numpy explicit step of the face lattice: the baseline of ``bench_tissue.py``.
 
-The same semi-implicit Euler step as ``facejax.integrate.ExplicitEuler`` on a
-``facejax.face.FaceModel``, with every force written analytically instead of by autodiff:
+The same semi-implicit Euler step as ``facejax.face.integrate.ExplicitEuler`` on a
+``facejax.face.model.FaceModel``, with every force written analytically instead of by autodiff:
 
 - biphasic springs: tension ``T = k L (s + (r − 1) softplus_w(s − s_t) sigmoid((s − s_t)/w))``
   along each spring (the derivative of ``forces.spring_energy``), strain ``s = |d|/L − 1``;
@@ -128,7 +128,7 @@ class NumpyTissue:
     # ------------------------------------------------------------------------- forces
 
     def force(self, x, v, external, jaw=0.0):
-        """(nfree, 3) total force: −∇Π plus damping, as ``facejax.face.total_force``."""
+        """(nfree, 3) total force: −∇Π plus damping, as ``facejax.face.model.total_force``."""
         bone, normal = self.bone_pose(jaw)
         xa = np.concatenate([x, bone])
         nnode, nfree = self.nnode, self.nfree

@@ -30,7 +30,7 @@ class Features:
     vertices: np.ndarray  # (n,) mesh vertex of each point
     ids: np.ndarray  # (n,) point ids (0-67 iBUG-68, >= 68 skin points)
     head_pose: np.ndarray | None  # (nframe, 6) or None
-    camera: object | None  # facejax.vision.camera.Camera
+    camera: object | None  # facejax.render.camera.Camera
     width: int
     height: int
     fps: float
@@ -135,7 +135,7 @@ def read_features(path, face=None) -> Features:
         raise FacejaxError(f"{pose_path}: {len(pose)} frames, but {csv} has {len(uv)}")
     camera = None
     if "camera" in meta:
-        from facejax.vision.camera import camera_from_json
+        from facejax.render.camera import camera_from_json
 
         camera = camera_from_json(meta["camera"], where=f"{meta_path}:camera")
     width = int(meta.get("width", camera.size[0] if camera is not None else 0))

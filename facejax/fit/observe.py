@@ -5,7 +5,7 @@
 (or, for points from a template tracker, fixed window-weighted averages of the skin around
 those vertices: :func:`with_window`, :mod:`facejax.fit.stencil`).
 
-The equilibrium is the reduced one (:mod:`facejax.reduced`), so one observation costs a few
+The equilibrium is the reduced one (:mod:`facejax.face.reduced`), so one observation costs a few
 dense Newton steps in ~80 unknowns and its Jacobian with respect to the ~40 controls one small
 solve per control. Every function here is traceable (call it inside a jit or vmap).
 
@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from facejax.controls import CONTROL_NAMES, control_bounds, face_controls
-from facejax.face import FaceModel, skin_positions
-from facejax.reduced import (
+from facejax.face.controls import CONTROL_NAMES, control_bounds, face_controls
+from facejax.face.model import FaceModel, skin_positions
+from facejax.face.reduced import (
     ReducedBasis,
     ReducedSolver,
     control_coupling,
@@ -33,7 +33,7 @@ from facejax.reduced import (
     solve_reduced,
     tangent_stiffness_inv,
 )
-from facejax.vision.camera import Camera, posed_camera, project
+from facejax.render.camera import Camera, posed_camera, project
 
 FIT_CONTROLS = tuple(n for n in CONTROL_NAMES if not n.startswith("gaze_"))
 FIT_INDEX = np.array([CONTROL_NAMES.index(n) for n in FIT_CONTROLS])
@@ -88,7 +88,7 @@ def _controls(obs: Observer, u: jax.Array):
 @eqx.filter_jit
 def linearized_at(obs: Observer, u: jax.Array, q: jax.Array) -> Observer:
     """``obs`` whose reduced solves use the tangent stiffness at ``(u, q)`` as their Newton
-    matrix (:func:`facejax.reduced.tangent_stiffness_inv`): a few BFGS steps, instead of
+    matrix (:func:`facejax.face.reduced.tangent_stiffness_inv`): a few BFGS steps, instead of
     dozens, for states near ``(u, q)`` — each fitted frame refreshes it at its warm start.
     The solution, and so every observation, does not depend on it; only the cost does."""
     c = _controls(obs, u)

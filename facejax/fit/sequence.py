@@ -11,7 +11,7 @@ into errors on fast onsets. Here the whole clip is simulated and its excitation 
 backward Euler in the reduced coordinates (reduced mass M = Φᵀ M Φ, Rayleigh damping
 C = α M + τ K₀ with the neutral reduced stiffness K₀), each step solved to convergence by
 Newton's method with the assembled step Hessian A_k = M/dt² + C/dt + K(q_k)
-(:func:`facejax.reduced.reduced_hessian`), back-tracked on the step's energy.
+(:func:`facejax.face.reduced.reduced_hessian`), back-tracked on the step's energy.
 
 The excitations (frames × 38, in their bounds) minimise the per-frame costs of
 :mod:`facejax.fit.frame` summed over the clip, plus temporal smoothness, by box-constrained
@@ -37,7 +37,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from facejax.controls import face_controls
+from facejax.face.controls import face_controls
+from facejax.face.integrate import backtrack
+from facejax.face.reduced import (
+    control_coupling,
+    coupling_columns,
+    positive_inverse,
+    reduced_energy,
+    reduced_hessian,
+)
 from facejax.fit.frame import FitSettings, activation_prior, data_residual
 from facejax.fit.observe import (
     FIT_INDEX,
@@ -48,15 +56,7 @@ from facejax.fit.observe import (
     points_3d,
     project_points,
 )
-from facejax.integrate import backtrack
 from facejax.muscles import hill
-from facejax.reduced import (
-    control_coupling,
-    coupling_columns,
-    positive_inverse,
-    reduced_energy,
-    reduced_hessian,
-)
 
 NEWTON_STEPS = 8  # per frame; 2–4 reach the tolerance from the predictor
 

@@ -185,7 +185,7 @@ def muscle_energy(muscles: FacialMuscles, x: jax.Array, anchor: jax.Array,
                   activation: jax.Array) -> jax.Array:
     """E = Σₑ a Fmax w l₀ Φ(l/l₀), J; −∇ₓE is the muscles' force on the free nodes.
 
-    anchor: (ne, 3) current anchors (see :func:`facejax.face.muscle_anchors`).
+    anchor: (ne, 3) current anchors (see :func:`facejax.face.model.muscle_anchors`).
     activation: (nmuscle,) in [0, 1].
     """
     return activation @ muscle_energies(muscles, x, anchor)

@@ -96,7 +96,7 @@ def _euler_np(flex, lat, axial):
 
 
 #: ``facejax track``'s ``head_pose.csv``: ``frame,rx,ry,rz,tx,ty,tz``, the axis-angle ``r`` of
-#: ``x_world = R(r) x_face + t`` (:func:`facejax.vision.camera.head_pose_transform`), NaN where a
+#: ``x_world = R(r) x_face + t`` (:func:`facejax.render.camera.head_pose_transform`), NaN where a
 #: frame's pose was not solved. The translation is not used: the neck sets where the head is.
 TRACK_COLUMNS = ("frame", "rx", "ry", "rz")
 #: Face frame (+x subject's left, +y up, +z out of the face; facejax.mesh) → neck frame

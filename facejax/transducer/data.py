@@ -145,8 +145,8 @@ class Dataset:
 def observer_identity(obs) -> dict:
     """What the features depend on besides the samples: model hash, camera, feature vertices,
     basis rank and a hash of the basis."""
-    from facejax.reduced import model_key
-    from facejax.vision.camera import camera_to_json
+    from facejax.face.reduced import model_key
+    from facejax.render.camera import camera_to_json
 
     h = hashlib.sha256()
     for a in (obs.basis.origin, obs.basis.basis):

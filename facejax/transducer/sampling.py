@@ -23,9 +23,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from facejax.controls import JAW_OPEN_MAX
 from facejax.errors import FacejaxError
-from facejax.expressions import ACTION_UNITS, BASIC_EXPRESSIONS, au_controls, expression_controls
+from facejax.face.controls import JAW_OPEN_MAX
+from facejax.face.expressions import (
+    ACTION_UNITS,
+    BASIC_EXPRESSIONS,
+    au_controls,
+    expression_controls,
+)
 
 SAMPLERS = ("mixed", "au", "uniform", "expressions")
 TEST_SAMPLERS = (*SAMPLERS, "au_heldout")

@@ -2,14 +2,14 @@
 Hessian.
 
 Generating training samples needs an equilibrium that is cheap per sample. A dense Newton step
-costs one reduced Hessian (:func:`facejax.reduced.reduced_hessian`, ~50 ms on level 0, 2 cores)
+costs one reduced Hessian (:func:`facejax.face.reduced.reduced_hessian`, ~50 ms on level 0, 2 cores)
 and an energy gradient ~4 ms, and a solve from neutral needs several. BFGS whose initial
 inverse Hessian is the neutral face's reduced stiffness inverse
 (``ReducedBasis.stiffness_inv``), with a step back-tracked on the energy, costs one gradient
 per iteration and reaches a stationarity ‖∂Π/∂q‖ of ~1e-5 N in 20–40
 iterations on level 0 (measured on mixed samples: features within 0.01 px of a 300-iteration
 solve in most samples; the chord iteration with the same matrix needs several times more). The
-minimised energy is :func:`facejax.reduced.reduced_energy`, so the samples are the equilibria
+minimised energy is :func:`facejax.face.reduced.reduced_energy`, so the samples are the equilibria
 that :func:`facejax.fit.observe.observe` solves, to the solvers' tolerances.
 
 Head pose enters only the projection, so one solve serves several views
@@ -22,9 +22,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from facejax.controls import face_controls
+from facejax.face.controls import face_controls
+from facejax.face.reduced import bfgs_equilibrium, reduced_energy
 from facejax.fit.observe import Observer, full_controls, points_3d, project_points
-from facejax.reduced import bfgs_equilibrium, reduced_energy
 
 
 class BFGSSolver(eqx.Module):
@@ -43,7 +43,7 @@ def neutral_stiffness_inv(obs: Observer) -> jax.Array:
     kinv = getattr(obs.basis, "stiffness_inv", None)
     if kinv is not None:
         return jnp.asarray(kinv)
-    from facejax.face import Controls
+    from facejax.face.model import Controls
 
     q = jnp.zeros(obs.basis.rank, obs.basis.origin.dtype)
     h = jax.jit(jax.jacfwd(jax.grad(reduced_energy)))(

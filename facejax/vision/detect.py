@@ -40,7 +40,7 @@ class FaceBox:
 
     @property
     def center(self) -> tuple[float, float]:
-        """Box centre ``(u, v)`` in the pixel-centre convention of :mod:`facejax.vision.camera`."""
+        """Box centre ``(u, v)`` in the pixel-centre convention of :mod:`facejax.render.camera`."""
         return self.x + (self.width - 1) / 2.0, self.y + (self.height - 1) / 2.0
 
     @property

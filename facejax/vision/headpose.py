@@ -1,6 +1,6 @@
 """Head pose per frame from 2D landmarks and the face's 3D points (``cv2.solvePnP``; host).
 
-Convention: the pose ``(r, t)`` is that of :func:`facejax.vision.camera.head_pose_transform`:
+Convention: the pose ``(r, t)`` is that of :func:`facejax.render.camera.head_pose_transform`:
 ``x_world = R(r) x_face + t`` (axis-angle ``r`` rad about the face-frame origin, ``t`` m), seen
 by a camera with world→camera extrinsics ``(R_c, t_c)``. solvePnP returns the face→camera
 transform ``(R_p, t_p)``; since ``R_p = R_c R(r)`` and ``t_p = R_c t + t_c``, the head pose is
@@ -125,7 +125,7 @@ def solve_head_pose(
 
     Args:
       uv: (n, 2) pixels. points3d: (n, 3) face-frame positions, m. camera: the
-        :class:`~facejax.vision.camera.Camera` (intrinsics and world extrinsics).
+        :class:`~facejax.render.camera.Camera` (intrinsics and world extrinsics).
       confidence: (n,) in [0, 1] or None (all 1); points below ``min_confidence`` are dropped.
       weights: (n,) prior rigidity weights (:func:`rigid_weights`) or None (all rigid); when at
         least ``min_points`` confident points have weight > 0.5 only those are used.

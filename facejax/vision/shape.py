@@ -4,7 +4,7 @@ A template match fails where the skin changes appearance most: mouth corners com
 smile, inner lip rims as the mouth opens, the jaw contour on weak texture. The tracker then
 predicts those points from the others. Nearest neighbours alone do it poorly where the motion
 field is strongly non-uniform (the lips, the jaw), so the prediction starts from the face
-model itself: the reduced basis of :mod:`facejax.reduced` (tissue displacement modes learned
+model itself: the reduced basis of :mod:`facejax.face.reduced` (tissue displacement modes learned
 from the muscle, jaw and lid responses of the full simulator) interpolated at the points and
 rotated with the mandible about the jaw hinge (lid motion is left to the modes).
 
@@ -66,8 +66,8 @@ class ShapeModel:
 
 def shape_model(surface_faces, model, basis, points, max_distance: float = 0.003,
                 max_modes: int = SHAPE_MODES) -> ShapeModel:
-    """:class:`ShapeModel` at face-frame ``points`` (n, 3) m of a :class:`facejax.face.
-    FaceModel` with skin triangles ``surface_faces`` (f, 3) and its :class:`facejax.reduced.
+    """:class:`ShapeModel` at face-frame ``points`` (n, 3) m of a :class:`facejax.face.model.
+    FaceModel` with skin triangles ``surface_faces`` (f, 3) and its :class:`facejax.face.reduced.
     ReducedBasis`: the modes and mandible weights are interpolated (barycentric) at each
     point's nearest place on the model's neutral skin, so the points may lie on another
     Loop level of the same face. The mean is ``points`` itself. A point that is NaN or farther

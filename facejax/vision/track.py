@@ -36,7 +36,7 @@ Tracking (:class:`Tracker`, :func:`track_frames`). Each frame:
      confidence; partial loss is carried as low confidence, never dropped. When fewer than
      ``min_tracked`` points stay above ``lost_confidence`` a FacejaxError says so.
 
-Pixel coordinates follow :mod:`facejax.vision.camera`: pixel centres at integer ``(u, v)``.
+Pixel coordinates follow :mod:`facejax.render.camera`: pixel centres at integer ``(u, v)``.
 """
 
 from __future__ import annotations
@@ -273,8 +273,8 @@ def face_geometry(face, ids, vertices, camera, camera_known: bool = True,
 def nominal_camera(width: int, height: int, fov_deg: float = 30.0):
     """The camera assumed for a video without ``camera.json``: square pixels, the given
     horizontal field of view, centred principal point, frontal to the face at 0.6 m
-    (:func:`facejax.vision.camera.frontal_camera`). Head poses are then relative to it."""
-    from facejax.vision.camera import frontal_camera
+    (:func:`facejax.render.camera.frontal_camera`). Head poses are then relative to it."""
+    from facejax.render.camera import frontal_camera
 
     return frontal_camera(int(width), int(height), fov_deg=fov_deg)
 
@@ -676,7 +676,7 @@ def model_masks(face, camera, vertices, center, window: int, vertex_positions=No
     """
     from scipy.sparse.csgraph import dijkstra
 
-    from facejax.render import Mesh, Renderer
+    from facejax.render.raster import Mesh, Renderer
 
     V = face.vertices if vertex_positions is None else np.asarray(vertex_positions, float)
     vertices = np.asarray(vertices, dtype=np.int64)
@@ -742,7 +742,7 @@ def half_masks(ids, window: int, samples: int | None = None) -> np.ndarray:
 
 
 def _pose_camera(camera, pose):
-    from facejax.vision.camera import posed_camera
+    from facejax.render.camera import posed_camera
 
     pose = np.zeros(6) if pose is None else np.asarray(pose, dtype=float)
     return posed_camera(camera, pose[:3], pose[3:])
@@ -772,8 +772,8 @@ def _view_cos(camera, pose, X, N) -> np.ndarray:
 
 def render_gray(face, camera, pose=None, vertex_positions=None, supersample: int = 2):
     """(H, W) uint8 gray render of the textured face (with eyes) under a head pose."""
-    from facejax.eyes import eye_meshes
-    from facejax.render import Mesh, Renderer
+    from facejax.face.eyes import eye_meshes
+    from facejax.render.raster import Mesh, Renderer
 
     V = face.vertices if vertex_positions is None else vertex_positions
     cam = _pose_camera(camera, pose)
@@ -868,8 +868,8 @@ def init_from_camera(
         pose, moves = refine_pose_by_render(frame0, face, camera, pose, X, settings)
         info["render_refinement_median_px"] = moves
     uv = _project(camera, pose, X)
-    from facejax.render import Mesh as RMesh
-    from facejax.render import Renderer
+    from facejax.render.raster import Mesh as RMesh
+    from facejax.render.raster import Renderer
 
     cam = _pose_camera(camera, pose)
     vis = Renderer(cam).visible([RMesh(face.vertices, face.faces)], X)
@@ -1035,7 +1035,7 @@ def mean_shape_in_box(face, box) -> np.ndarray:
     cheeks; the shape's landmarks are scaled so that the outer eye corners and the chin fit
     the proportions measured on renders of the generic face.
     """
-    from facejax.vision.camera import frontal_camera, project
+    from facejax.render.camera import frontal_camera, project
 
     cam = frontal_camera(512, 512)
     uv = np.asarray(project(cam, face.vertices[face.ibug68]), dtype=float)

@@ -12,7 +12,7 @@ skin points; each id is tied to one mesh vertex by a ``landmark_vertices`` list 
 ``head_pose.csv``::
 
     frame,rx,ry,rz,tx,ty,tz            axis-angle rad and m, x_world = R(r) x_face + t
-                                       (facejax.vision.camera.head_pose_transform); NaN where
+                                       (facejax.render.camera.head_pose_transform); NaN where
                                        a frame's pose could not be solved
 
 ``clip.json`` (written by ``facejax synth`` beside ``video.mp4`` and ``camera.json``)::
@@ -497,8 +497,8 @@ def read_clip_json(path) -> ClipMeta:
 
 
 def read_camera_json(path):
-    """A :class:`~facejax.vision.camera.Camera` from a ``camera.json`` (camera_to_json format)."""
-    from facejax.vision.camera import camera_from_json
+    """A :class:`~facejax.render.camera.Camera` from a ``camera.json`` (camera_to_json format)."""
+    from facejax.render.camera import camera_from_json
 
     p = _readable(path, "camera file")
     data = _load_json(p, "camera file")

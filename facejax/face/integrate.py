@@ -7,7 +7,7 @@ user-facing entry points (and ``stable_time_step``'s power iteration, on the hos
 Implicit solves are Newton–Krylov: Newton iterations whose linear systems (with the Hessian of
 an energy, symmetric positive definite near a stable state) are solved by conjugate gradients,
 preconditioned by each tissue column's rest Hessian block. The Hessian is assembled once per
-Newton step as a block-sparse matrix (:mod:`facejax.stiffness`, :mod:`facejax.tissue.sparse`),
+Newton step as a block-sparse matrix (:mod:`facejax.face.stiffness`, :mod:`facejax.tissue.sparse`),
 so a CG iteration costs one sparse product (~2 ms on level 1) instead of an autodiff
 Hessian–vector product (~18 ms); ``hessian = "autodiff"`` keeps the matrix-free products.
 Gradients flow through the solves by the implicit function theorem (a ``custom_jvp`` whose
@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from facejax.errors import FacejaxError
-from facejax.face import (
+from facejax.face.model import (
     Controls,
     FaceModel,
     FaceState,
@@ -44,7 +44,7 @@ from facejax.face import (
     potential_energy,
     total_force,
 )
-from facejax.stiffness import incremental_hessian, potential_hessian
+from facejax.face.stiffness import incremental_hessian, potential_hessian
 from facejax.tissue import forces as tf
 from facejax.tissue.sparse import block_matvec
 
@@ -54,7 +54,7 @@ class Integrator(eqx.Module):
 
     ``min_chunk_frames``: the fewest frames worth one call of :func:`simulate` when a rollout
     is run in chunks for progress (a call has a fixed cost, ~35 ms on level 1, that only
-    matters to a stepper as fast as :class:`facejax.reduced_dynamics.ReducedImplicitEuler`)."""
+    matters to a stepper as fast as :class:`facejax.face.reduced_dynamics.ReducedImplicitEuler`)."""
 
     min_chunk_frames: ClassVar[int] = 1
 
@@ -150,8 +150,8 @@ def step_dissipation(model: FaceModel, state: FaceState, controls: Controls,
                   + model.mass_damping * jnp.sum(m * dx**2))
 
 
-# The names configs choose from (facejax.simulation.make_integrator builds each; "reduced" is
-# facejax.reduced_dynamics.ReducedImplicitEuler).
+# The names configs choose from (facejax.face.simulation.make_integrator builds each; "reduced" is
+# facejax.face.reduced_dynamics.ReducedImplicitEuler).
 INTEGRATORS = ("explicit", "implicit", "reduced")
 
 
@@ -328,12 +328,12 @@ def equilibrium(
 
     Differentiable with respect to the model and controls by implicit differentiation.
     ``x0`` (nfree, 3) warm-starts the solve; by default the rest lattice carried with the jaw
-    and lids (:func:`facejax.face.kinematic_guess`). Newton–CG stops after
+    and lids (:func:`facejax.face.model.kinematic_guess`). Newton–CG stops after
     ``solver.newton_steps`` iterations even if not converged: start near the solution (a
     previous frame, or ``kinematic_guess``) for large control changes.
 
     ``coarse = (Φ (nfree, 3, r), (ΦᵀKΦ)⁻¹ (r, r))``, a few dozen displacement modes and the
-    inverse of the stiffness restricted to them (:func:`facejax.reduced.coarse_space`), adds a
+    inverse of the stiffness restricted to them (:func:`facejax.face.reduced.coarse_space`), adds a
     coarse correction to the CG preconditioner: the long-wavelength modes that block Jacobi
     leaves to CG converge at once, so solves and tangents need far fewer iterations.
     """
@@ -387,7 +387,7 @@ def simulate(
       controls: a :class:`Controls` whose leaves carry a leading frame axis (nframe, ...),
         held constant over each frame's substeps.
       integrator: an :class:`Integrator` (:class:`ExplicitEuler`, :class:`ImplicitEuler` or
-        :class:`facejax.reduced_dynamics.ReducedImplicitEuler`); its ``dt`` is the substep,
+        :class:`facejax.face.reduced_dynamics.ReducedImplicitEuler`); its ``dt`` is the substep,
         the frame interval ``substeps * dt``.
       checkpoint: rematerialise each frame's substeps in the backward pass, so a gradient's
         memory grows with frames, not steps.

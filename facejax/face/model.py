@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from facejax.eyes import eyelid_shift
+from facejax.face.eyes import eyelid_shift
 from facejax.mesh.facemesh import FaceMesh
 from facejax.muscles import hill
 from facejax.muscles.facial import FacialMuscles, build_muscles, muscle_energy, no_muscles
@@ -74,7 +74,7 @@ class FaceModel(eqx.Module):
     tau_activation: jax.Array  # (2,) s, activation / deactivation time constants
     # preconditioner data: rest Hessian blocks of each tissue column (not a physical parameter)
     column_stiffness: jax.Array  # (nvert, 3 * nlayer, 3 * nlayer) N/m
-    # the sparsity pattern of the assembled Hessian (facejax.stiffness.potential_hessian)
+    # the sparsity pattern of the assembled Hessian (facejax.face.stiffness.potential_hessian)
     hessian: HessianPattern | None = None
 
     @property
@@ -338,7 +338,7 @@ def eyelid_energy(model: FaceModel, x: jax.Array, eyelid: jax.Array) -> jax.Arra
     """The closing lids, J: the tarsal plate carries the lid's tissue over the globe.
 
     Each eye ``e`` closed by ``c = eyelid[e]`` pulls its lid nodes toward ``rest + c · shift``
-    with stiffness ``c · lid_k`` (zero when open; see :mod:`facejax.eyes`).
+    with stiffness ``c · lid_k`` (zero when open; see :mod:`facejax.face.eyes`).
     """
     nl, nv = model.nlayer, model.nvert
     xr = x.reshape(nl, nv, 3)

@@ -1,7 +1,7 @@
 """The face's stiffness assembled element by element: in a subspace, Jᵀ (∂²Π/∂x²) J, and in
 full, as the block-sparse matrices of the implicit solvers' Newton steps.
 
-The reduced Hessian of :func:`facejax.reduced.reduced_energy` by forward-over-reverse autodiff
+The reduced Hessian of :func:`facejax.face.reduced.reduced_energy` by forward-over-reverse autodiff
 costs r Hessian–vector products of the whole lattice (~250 ms on level 0, r = 84, 2-core CPU).
 Here every energy term's small local Hessian (3×3 per spring, fibre and contact node, 18×18 per
 prism for volume and transverse shear) is formed directly and scattered into the lattice's
@@ -13,9 +13,9 @@ subspace with Jacobian J = ∂x/∂q is that matrix's product with J, a few node
 each element's Hessian to its nodes' rows of J and scattering K J onto the nodes took 125–160 ms
 (the scatter of r-wide rows dominated).
 
-The local energies are the formulas of :func:`facejax.face.potential_energy`'s terms, built from
-the same density functions; ``tests/test_stiffness.py`` checks the assembly against autodiff's
-Hessian, so the two cannot drift apart silently.
+The local energies are the formulas of :func:`facejax.face.model.potential_energy`'s terms,
+built from the same density functions; ``tests/test_stiffness.py`` checks the assembly against
+autodiff's Hessian, so the two cannot drift apart silently.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from facejax.face import Controls, FaceModel, all_nodes, bone_pose, muscle_anchors
+from facejax.face.model import Controls, FaceModel, all_nodes, bone_pose, muscle_anchors
 from facejax.muscles.facial import force_length_integral
 from facejax.tissue import forces as tf
 from facejax.tissue.sparse import assemble, projected_product
@@ -146,7 +146,7 @@ def node_hessians(model: FaceModel, x: jax.Array, controls: Controls, bone, norm
 
 
 def potential_hessian(model: FaceModel, x: jax.Array, controls: Controls) -> jax.Array:
-    """(nfree, 3, 3K) N/m: ∂²Π/∂x² of :func:`facejax.face.potential_energy` at ``x``
+    """(nfree, 3, 3K) N/m: ∂²Π/∂x² of :func:`facejax.face.model.potential_energy` at ``x``
     (nfree, 3), assembled in ``model.hessian``'s pattern. Exact up to rounding."""
     bone, normal = bone_pose(model, controls)
     xa = all_nodes(model, x, bone)
@@ -157,7 +157,7 @@ def potential_hessian(model: FaceModel, x: jax.Array, controls: Controls) -> jax
 def incremental_hessian(model: FaceModel, x: jax.Array, controls: Controls, x_start: jax.Array,
                         dt: float) -> jax.Array:
     """(nfree, 3, 3K) N/m: the Hessian of backward Euler's incremental potential
-    (:func:`facejax.integrate.ImplicitEuler`) at ``x`` for a step of ``dt`` seconds from
+    (:func:`facejax.face.integrate.ImplicitEuler`) at ``x`` for a step of ``dt`` seconds from
     ``x_start``: (1/dt² + α/dt) M + ∂²Π/∂x² + the damping's dissipation (the springs'
     γ u uᵀ / dt and the prisms' τ V₀ ∇γᵀ G ∇γ / dt, directions frozen at ``x_start``)."""
     bone, normal = bone_pose(model, controls)

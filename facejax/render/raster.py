@@ -10,7 +10,7 @@ Lambert key + fill + ambient and a Blinn–Phong highlight. Big triangles cost t
 and no more, so no special path is needed for them.
 
 This is the observation side of the simulator (not traced by jax). Camera conventions are those of
-:mod:`facejax.vision.camera` (OpenCV: pixel centres at integers, image v down).
+:mod:`facejax.render.camera` (OpenCV: pixel centres at integers, image v down).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from facejax.errors import FacejaxError
-from facejax.vision.camera import Camera
+from facejax.render.camera import Camera
 
 F32 = np.float32
 _DEFAULT_ALBEDO = (0.78, 0.78, 0.78)
@@ -464,7 +464,7 @@ class Renderer:
     """Renders lists of meshes through one camera to RGB, depth and id buffers.
 
     Args:
-      camera: the :class:`~facejax.vision.camera.Camera`.
+      camera: the :class:`~facejax.render.camera.Camera`.
       light: a :class:`Light`.
       background: RGB 0..255 or a (H, W, 3) uint8 image.
       cull_backfaces: drop faces seen from behind (faster; open meshes then look hollow from

@@ -3,7 +3,7 @@
 One :class:`FaceRenderer` per clip: it frames the face once (so the camera does not move
 between frames) and renders the skin of each frame with the face texture and both eyeballs
 looking along the frame's gaze. The head pose is folded into the camera
-(:func:`facejax.vision.camera.posed_camera`), so vertices are never moved for it.
+(:func:`facejax.render.camera.posed_camera`), so vertices are never moved for it.
 """
 
 from __future__ import annotations
@@ -13,14 +13,14 @@ import math
 
 import numpy as np
 
-from facejax.eyes import eye_meshes
+from facejax.face.eyes import eye_meshes
 from facejax.mesh.facemesh import FaceMesh
 
 
 def framing_camera(face: FaceMesh, width: int, height: int, fov_deg: float = 25.0,
                    margin: float = 1.15):
     """A frontal camera whose view holds the whole face with ``margin`` around it."""
-    from facejax.vision.camera import frontal_camera
+    from facejax.render.camera import frontal_camera
 
     lo, hi = face.vertices.min(0), face.vertices.max(0)
     target = tuple(0.5 * (lo + hi))
@@ -55,7 +55,7 @@ ORAL_CAVITY_RGB = (0.22, 0.07, 0.07)
 def oral_cavity(face: FaceMesh):
     """A dark backdrop behind the mouth slit, so an open mouth shows a mouth, not the
     background: a flat ellipse 2.5 cm behind the lips (inside the chin's curve)."""
-    from facejax.render import Mesh
+    from facejax.render.raster import Mesh
 
     lm, v = face.landmarks, face.vertices
     if not all(k in lm for k in ("cheilion_l", "cheilion_r", "stomion")):
@@ -77,14 +77,14 @@ class FaceRenderer:
 
     Args:
       face: the face (topology, UVs, texture, landmarks for the eyes).
-      width, height: pixels. camera: a :class:`~facejax.vision.camera.Camera` (default:
-        :func:`framing_camera`). light: a :class:`facejax.render.Light` (default lighting).
+      width, height: pixels. camera: a :class:`~facejax.render.camera.Camera` (default:
+        :func:`framing_camera`). light: a :class:`facejax.render.raster.Light` (default lighting).
       supersample: anti-aliasing factor. background: RGB 0..255.
     """
 
     def __init__(self, face: FaceMesh, width: int = 512, height: int = 512, camera=None,
                  light=None, supersample: int = 2, background=(245, 245, 245)):
-        from facejax.render import Renderer
+        from facejax.render.raster import Renderer
 
         self.face = face
         self.mouth = oral_cavity(face)
@@ -100,7 +100,7 @@ class FaceRenderer:
         gaze: (yaw, pitch) rad. head_pose: optional (rvec (3,), tvec (3,)) rigid head motion.
         colors: optional (nvert, 3) per-vertex RGB in [0, 1] instead of the texture.
         """
-        from facejax.render import Mesh
+        from facejax.render.raster import Mesh
 
         face = self.face
         if colors is None:
@@ -116,7 +116,7 @@ class FaceRenderer:
     def visible(self, skin: np.ndarray, points: np.ndarray, head_pose=None) -> np.ndarray:
         """(n,) bool: which face-frame points (n, 3) m, e.g. landmarks, the skin (nvert, 3)
         does not hide from the camera after ``head_pose`` (one depth render)."""
-        from facejax.render import Mesh
+        from facejax.render.raster import Mesh
 
         with self._posed(head_pose):
             return self.renderer.visible([Mesh(skin, self.face.faces)], points)
@@ -127,7 +127,7 @@ class FaceRenderer:
         if head_pose is None:
             yield
             return
-        from facejax.vision.camera import posed_camera
+        from facejax.render.camera import posed_camera
 
         cam = self.renderer.camera
         self.renderer.camera = posed_camera(cam, *head_pose)
@@ -144,7 +144,7 @@ class FaceRenderer:
 
     def project(self, points: np.ndarray, head_pose=None) -> np.ndarray:
         """(n, 2) pixel coordinates of face-frame points (n, 3), after the head pose."""
-        from facejax.vision.camera import posed_camera, project
+        from facejax.render.camera import posed_camera, project
 
         cam = self.camera if head_pose is None else posed_camera(self.camera, *head_pose)
         return np.asarray(project(cam, np.asarray(points)))

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facejax.commands.common import check_out, progress, versions
+from facejax.app.outputs import check_out, progress, versions
 from facejax.errors import FacejaxError
 
 DEFAULT_OUT = "results/fit"
@@ -112,7 +112,7 @@ def observer_for(face_spec: dict, camera, vertices, prog=None):
     import jax
     import jax.numpy as jnp
 
-    from facejax.commands.face import build_with_basis
+    from facejax.app.commands.face import build_with_basis
     from facejax.fit.observe import Observer
 
     b, rb = build_with_basis(face_spec, prog)
@@ -130,7 +130,7 @@ def au_intensities(u: np.ndarray) -> tuple[list[str], np.ndarray]:
     the fitted controls on the AU → control matrix."""
     from scipy.optimize import lsq_linear
 
-    from facejax.expressions import ACTION_UNITS, au_controls
+    from facejax.face.expressions import ACTION_UNITS, au_controls
     from facejax.fit.observe import FIT_INDEX
 
     names = list(ACTION_UNITS)
@@ -155,7 +155,7 @@ def _plot_activations(path: Path, times, full_u, full_std, full_feature_std, dpi
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from facejax.controls import CONTROL_NAMES, control_bounds
+    from facejax.face.controls import CONTROL_NAMES, control_bounds
     from facejax.fit.uncertainty import STD_LIMIT
 
     lo, hi = control_bounds()
@@ -229,7 +229,7 @@ def write_resynthesis(path: Path, b, obs, fit, feats, frames, tick=None) -> None
     import jax.numpy as jnp
 
     from facejax.fit.observe import feature_points, project_points, skin
-    from facejax.scene import FaceRenderer
+    from facejax.render.scene import FaceRenderer
     from facejax.vision.video import write_video
 
     h, w = frames[0].shape[:2]
@@ -257,10 +257,10 @@ def write_resynthesis(path: Path, b, obs, fit, feats, frames, tick=None) -> None
 
 
 def retarget_spec(args) -> dict | None:
-    """The face of ``--retarget`` as a :func:`facejax.commands.face.face_spec` (``{"level"}``
+    """The face of ``--retarget`` as a :func:`facejax.app.commands.face.face_spec` (``{"level"}``
     or ``{"mesh", "landmarks", "units"}``), or None without it; a bad value is a
     :class:`FacejaxError` naming the option."""
-    from facejax.commands.face import MAX_LEVEL, MIN_LEVEL, UNITS
+    from facejax.app.commands.face import MAX_LEVEL, MIN_LEVEL, UNITS
 
     face = getattr(args, "retarget", None)
     landmarks = getattr(args, "retarget_landmarks", None)
@@ -298,12 +298,12 @@ def write_retarget(folder: Path, b, full_u: np.ndarray, fps: float, size: int,
                    tick=None) -> dict:
     """``retarget.mp4`` and ``retarget_face.png`` (its frame of the largest skin displacement)
     in ``folder``: the controls ``full_u`` (nframe, ncontrol) on the face ``b`` (a
-    :class:`~facejax.commands.face.Built`), each frame at its static equilibrium, warm-started
+    :class:`~facejax.app.commands.face.Built`), each frame at its static equilibrium, warm-started
     from the one before. Returns the figures for the summary."""
-    from facejax.commands.common import write_png
-    from facejax.face import skin_positions
-    from facejax.scene import FaceRenderer
-    from facejax.simulation import static_poses
+    from facejax.app.outputs import write_png
+    from facejax.face.model import skin_positions
+    from facejax.face.simulation import static_poses
+    from facejax.render.scene import FaceRenderer
     from facejax.vision.video import write_video
 
     renderer = FaceRenderer(b.face, size, size, supersample=1)
@@ -361,12 +361,12 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
     ``feats``: already-read :class:`facejax.fit.io.Features`; ``settings``: a FitSettings
     (default: from ``args``)."""
     from facejax.atomic import write_json
-    from facejax.controls import CONTROL_NAMES
+    from facejax.face.controls import CONTROL_NAMES
     from facejax.fit import io as fio
     from facejax.fit.frame import fit_frames
     from facejax.fit.observe import FIT_INDEX, NFIT, with_window
     from facejax.fit.uncertainty import frame_std, identifiability
-    from facejax.vision.camera import intrinsics_from_fov
+    from facejax.render.camera import intrinsics_from_fov
 
     t_start = time.perf_counter()
     timings = {}
@@ -376,7 +376,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
         raise FacejaxError(f"--method {method} needs --transducer DIR (a trained transducer)")
     retarget, retarget_face = retarget_spec(args), None
     if retarget is not None:  # a bad mesh fails here, before the fit
-        from facejax.commands.face import build
+        from facejax.app.commands.face import build
 
         t = time.perf_counter()
         retarget_face = build(retarget)
@@ -397,7 +397,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
     uv, conf = feats.uv[:n], feats.confidence[:n]
     camera = feats.camera
     if camera is None:  # a pinhole from the image size; the pose's depth fits the scale
-        from facejax.vision.camera import Camera
+        from facejax.render.camera import Camera
 
         fx, fy, cx, cy = intrinsics_from_fov(feats.width, feats.height, 30.0)
         camera = Camera(fx, fy, cx, cy, np.eye(3), np.zeros(3), feats.width, feats.height)
@@ -523,7 +523,7 @@ def fit_into(folder: Path, args, prog, feats=None, settings=None) -> dict:
 
 def _scatter(u_fit, n):
     """(n, ncontrol) control vectors of fitted controls (gaze 0)."""
-    from facejax.controls import CONTROL_NAMES
+    from facejax.face.controls import CONTROL_NAMES
     from facejax.fit.observe import FIT_INDEX
 
     out = np.zeros((n, len(CONTROL_NAMES)))
@@ -582,7 +582,7 @@ def _transducer_fit(obs, u0, pose0, uv, conf):
 def _track_video(video: Path, folder: Path, prog, settings=None):
     """Track a video with ``facejax track``'s defaults (or tracker ``settings``) into
     ``folder``; its Features."""
-    from facejax.commands import track as track_cmd
+    from facejax.app.commands import track as track_cmd
     from facejax.fit.io import read_features
 
     parser = argparse.ArgumentParser()
@@ -641,9 +641,9 @@ def inverse_demo(folder: Path, prog, level: int = 0, size: int = 384,
                  solver: str = "box_gauss_newton", max_steps: int = 8) -> dict:
     """Synthesize a short smile with hidden truth (``clip/``), track it (``tracking/``), fit it
     (``fit/``); returns the fit's summary (recovered-vs-true errors in ``errors_vs_truth``)."""
-    from facejax.commands.face import build
-    from facejax.commands.synth import simulate_clip, write_clip_folder
-    from facejax.expressions import timeline_from_dict
+    from facejax.app.commands.face import build
+    from facejax.app.commands.synth import simulate_clip, write_clip_folder
+    from facejax.face.expressions import timeline_from_dict
 
     tl = timeline_from_dict(DEMO_TIMELINE, "demo timeline")
     spec = {"level": int(level)}

@@ -3,7 +3,7 @@
 ``facejax simulate --expression NAME | --timeline FILE [--level N] [--fps F] [--duration S]
 [--yaw DEG] [--pitch DEG] [--show-landmarks] [--out DIR]`` rolls the face out under the controls
 of a preset expression (neutral → the expression over 0.4 s, then held) or of a keyframed
-timeline (format: :mod:`facejax.expressions`) and writes a results folder:
+timeline (format: :mod:`facejax.face.expressions`) and writes a results folder:
 
   video.mp4          the rendered face (texture, eyes following the gaze), frontal or seen
                      turned (--yaw, --pitch), with the visible landmarks (--show-landmarks)
@@ -24,7 +24,8 @@ import json
 import time
 from pathlib import Path
 
-from facejax.commands.common import (
+from facejax.app.commands.face import add_face_arguments, build, face_spec, figures
+from facejax.app.outputs import (
     check_out,
     positive_number,
     progress,
@@ -32,14 +33,13 @@ from facejax.commands.common import (
     versions,
     write_png,
 )
-from facejax.commands.face import add_face_arguments, build, face_spec, figures
 from facejax.errors import FacejaxError
 
 DEFAULT_OUT = "results/simulate"
 
 
 def register(subparsers) -> None:
-    from facejax.expressions import EXPRESSIONS
+    from facejax.face.expressions import EXPRESSIONS
 
     p = subparsers.add_parser(
         "simulate", help="simulate an expression or a timeline and render it",
@@ -92,7 +92,7 @@ def cmd_expressions(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from facejax import expressions as X
+    from facejax.face import expressions as X
 
     if args.format:
         print(X.__doc__.split("**Timelines**", 1)[1].strip())
@@ -119,7 +119,7 @@ def cmd_expressions(args) -> int:
 
 
 def _timeline(args):
-    from facejax.expressions import expression_timeline, load_timeline
+    from facejax.face.expressions import expression_timeline, load_timeline
 
     if args.expression is not None:
         if args.intensity > 1:
@@ -136,7 +136,7 @@ def cmd_simulate(args) -> int:
     from rich.console import Console
 
     from facejax.atomic import atomic_path, write_json
-    from facejax.simulation import make_integrator, rollout_timeline
+    from facejax.face.simulation import make_integrator, rollout_timeline
 
     spec = face_spec(args)
     if not 64 <= args.size <= 2048:
@@ -169,7 +169,7 @@ def cmd_simulate(args) -> int:
             clip = rollout_timeline(b.model, tl, fps, duration, integrator,
                                     on_chunk=lambda n: prog.advance(task, n))
         except (RuntimeError, ValueError) as err:
-            from facejax.commands.common import diverged
+            from facejax.app.outputs import diverged
 
             raise diverged(err) from None
         timings["rollout_s"] = time.perf_counter() - t
@@ -179,7 +179,7 @@ def cmd_simulate(args) -> int:
             t = time.perf_counter()
             view = None
             if args.yaw or args.pitch:
-                from facejax.scene import view_pose
+                from facejax.render.scene import view_pose
 
                 view = view_pose(b.face, args.yaw, args.pitch)
             write_clip_media(tmp, b.face, clip, fps, args.size, lambda: prog.advance(task),
@@ -207,14 +207,14 @@ def cmd_simulate(args) -> int:
 
 
 def _nonzero(vec) -> dict:
-    from facejax.controls import dict_from_vector
+    from facejax.face.controls import dict_from_vector
 
     return {k: round(v, 6) for k, v in dict_from_vector(vec).items() if abs(v) > 1e-12}
 
 
 def write_clip_tables(folder: Path, model, face, clip) -> None:
     """activations.csv, muscle_activation.csv, landmarks3d.csv of a clip."""
-    from facejax.controls import CONTROL_NAMES
+    from facejax.face.controls import CONTROL_NAMES
 
     with open(folder / "activations.csv", "w") as fh:
         fh.write("frame,time," + ",".join(CONTROL_NAMES) + "\n")
@@ -239,15 +239,15 @@ def write_clip_media(folder: Path, face, clip, fps: float, size: int, tick, titl
                      sheet: bool = True, meshes=("obj", "glb"), head_pose=None) -> None:
     """video.mp4 (with ``video``: codec ``fourcc``, rendered at ``supersample`` times the size
     per axis; ``landmarks`` draws the iBUG-68 points; ``head_pose`` (rvec, tvec) views the head
-    posed, e.g. :func:`facejax.scene.view_pose`), contact_sheet.png (with ``sheet``) and the
+    posed, e.g. :func:`facejax.render.scene.view_pose`), contact_sheet.png (with ``sheet``) and the
     final mesh in each of the formats ``meshes`` (face_final.obj/.glb/.ply) of a clip."""
     import cv2
     import numpy as np
 
-    from facejax.controls import CONTROL_NAMES
+    from facejax.face.controls import CONTROL_NAMES
     from facejax.mesh import save_mesh
-    from facejax.render import contact_sheet, overlay_points
-    from facejax.scene import FaceRenderer
+    from facejax.render.raster import contact_sheet, overlay_points
+    from facejax.render.scene import FaceRenderer
     from facejax.vision.video import write_video
 
     gi = CONTROL_NAMES.index("gaze_yaw")
@@ -285,7 +285,7 @@ def write_clip_media(folder: Path, face, clip, fps: float, size: int, tick, titl
 def clip_summary(b, clip, fps: float, integrator: str, timings: dict) -> dict:
     import numpy as np
 
-    from facejax.controls import dict_from_vector
+    from facejax.face.controls import dict_from_vector
 
     d = np.linalg.norm(clip.skin - clip.skin[0], axis=2) * 1e3
     peak = np.abs(clip.controls).max(0)

@@ -7,7 +7,7 @@ picks the kind (simulate, synth, track, fit, train, compare, neck_simulate, neck
 overrides keys (``--set video.fps=15``, repeatable). ``--out`` defaults to ``output.dir``, else
 ``results/<CONFIG name>``. A ``[sweep]`` table runs one sub-folder per point and writes
 ``summary.csv``; a killed sweep started again resumes. The folder layout:
-:mod:`facejax.experiments`.
+:mod:`facejax.app.experiments`.
 """
 
 from __future__ import annotations
@@ -36,8 +36,8 @@ def register(subparsers) -> None:
 def cmd_run(args) -> int:
     from rich.console import Console
 
-    from facejax import experiments as X
-    from facejax.commands.common import progress
+    from facejax.app import experiments as X
+    from facejax.app.outputs import progress
     from facejax.config import load_config, parse_override
 
     overrides = dict(parse_override(text) for text in args.set)

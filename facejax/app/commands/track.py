@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facejax.commands.common import (
+from facejax.app.outputs import (
     NullProgress,
     check_out,
     integer_arg,
@@ -128,7 +128,7 @@ def _file(opt: str, path) -> Path:
 
 
 def _face_spec(args, clip) -> dict:
-    from facejax.commands.face import face_spec
+    from facejax.app.commands.face import face_spec
 
     if args.mesh is not None and args.landmarks_3d is None:
         raise FacejaxError("--mesh needs --landmarks-3d (its landmark JSON)")
@@ -249,10 +249,10 @@ def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dic
     ``settings``: the :class:`~facejax.vision.track.TrackerSettings` (default: the tracker's,
     with ``args.window``); ``inputs``: :func:`_inputs` of ``args`` (computed when None);
     ``prog``: a rich ``Progress`` for the stages (none when None)."""
-    from facejax.commands.face import load_spec
+    from facejax.app.commands.face import load_spec
+    from facejax.render.camera import camera_to_json
     from facejax.vision import track as T
     from facejax.vision import tracks_io as io
-    from facejax.vision.camera import camera_to_json
     from facejax.vision.headpose import track_head_pose
     from facejax.vision.video import iter_video, video_fps
 
@@ -369,7 +369,7 @@ def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dic
         "tracker": tracks.settings,
         "camera": camera_to_json(cam),
         "camera_source": cam_desc,
-        "head_pose_convention": "x_world = R(r) x_face + t (facejax.vision.camera."
+        "head_pose_convention": "x_world = R(r) x_face + t (facejax.render.camera."
                                 "head_pose_transform), r axis-angle rad, t m",
         "face": spec,
         "shape_prior": None if mode == "--import-tracks" or args.no_shape_prior else
@@ -395,7 +395,7 @@ def _shape_prior(spec: dict, points, prog):
     """The face model's shape space at the tracked points (:mod:`facejax.vision.shape`).
     The generic face's comes from its level-0 model at every level (interpolated on the skin:
     one cached basis serves them all); an imported face's from its own model."""
-    from facejax.commands.face import build_with_basis
+    from facejax.app.commands.face import build_with_basis
     from facejax.vision.shape import shape_model
 
     b, rb = build_with_basis({"level": 0} if "level" in spec else spec, prog)

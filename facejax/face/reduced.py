@@ -1,6 +1,6 @@
 """Reduced (subspace) equilibrium of the face: the fast, differentiable path for fitting.
 
-The full quasi-static solve (:func:`facejax.integrate.equilibrium`) works on every lattice
+The full quasi-static solve (:func:`facejax.face.integrate.equilibrium`) works on every lattice
 coordinate (10k on level 0) by Newton–CG; its tangent with respect to 40 controls costs 40
 ill-conditioned CG solves (~11 s on level 0, measured). Fitting needs that Jacobian at every
 solver iteration of every frame, so it solves the same energy in a low-dimensional subspace
@@ -39,7 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from facejax.face import (
+from facejax.face.integrate import EquilibriumSolver, backtrack, equilibrium
+from facejax.face.model import (
     Controls,
     FaceModel,
     _hinge,
@@ -49,9 +50,8 @@ from facejax.face import (
     potential_energy,
     rotate_about_axis,
 )
-from facejax.integrate import EquilibriumSolver, backtrack, equilibrium
+from facejax.face.stiffness import projected_hessian
 from facejax.muscles.facial import entry_energies
-from facejax.stiffness import projected_hessian
 from facejax.tissue import forces as tf
 
 BASIS_VERSION = 5
@@ -81,7 +81,7 @@ def _rotate(model: FaceModel, x: jax.Array, angle: jax.Array) -> jax.Array:
 
 def carry(model: FaceModel, y: jax.Array, pose: jax.Array) -> jax.Array:
     """(nfree, 3): jaw-closed, lids-open node positions ``y`` moved with their bone to ``pose``
-    (jaw rad, eyelid l, eyelid r) — :func:`facejax.face.kinematic_guess` for any ``y``."""
+    (jaw rad, eyelid l, eyelid r) — :func:`facejax.face.model.kinematic_guess` for any ``y``."""
     shift = jnp.einsum("e,evk->vk", pose[1:], model.lid_shift)
     return _rotate(model, y + jnp.tile(shift, (model.nlayer, 1)), pose[0])
 
@@ -241,7 +241,7 @@ def subspace_jacobian(model: FaceModel, rb: ReducedBasis, controls: Controls) ->
 def reduced_hessian(model: FaceModel, rb: ReducedBasis, controls: Controls,
                     q: jax.Array) -> jax.Array:
     """(r, r) N/m: ∂²Π/∂q² of :func:`reduced_energy` at ``(controls, q)``, assembled element
-    by element (:func:`facejax.stiffness.projected_hessian`; ~50 ms on level 0 at r = 96, 5×
+    by element (:func:`facejax.face.stiffness.projected_hessian`; ~50 ms on level 0 at r = 96, 5×
     faster than autodiff's)."""
     return projected_hessian(model, positions(model, rb, controls, q), controls,
                              subspace_jacobian(model, rb, controls))
@@ -273,9 +273,9 @@ def control_coupling(model: FaceModel, rb: ReducedBasis, controls: Controls,
 
 
 def coupling_columns(model: FaceModel) -> np.ndarray:
-    """(nmuscle + 3,) the :data:`facejax.controls.CONTROL_NAMES` index of each column of
+    """(nmuscle + 3,) the :data:`facejax.face.controls.CONTROL_NAMES` index of each column of
     :func:`control_coupling`."""
-    from facejax.controls import CONTROL_NAMES
+    from facejax.face.controls import CONTROL_NAMES
 
     kin = [CONTROL_NAMES.index(n) for n in ("jaw_open", "eyelid_close_l", "eyelid_close_r")]
     return np.array(list(range(model.muscles.nmuscle)) + kin)
@@ -286,7 +286,7 @@ _solve_jit = eqx.filter_jit(solve_reduced)
 
 def coarse_space(rb: ReducedBasis) -> tuple[jax.Array, jax.Array]:
     """``(Φ, (ΦᵀK₀Φ)⁻¹)`` with K₀ the Hessian at the neutral face: the coarse space that
-    :func:`facejax.integrate.equilibrium` can add to its CG preconditioner."""
+    :func:`facejax.face.integrate.equilibrium` can add to its CG preconditioner."""
     return rb.basis, rb.stiffness_inv
 
 
@@ -304,8 +304,8 @@ MOUTH_AUS = ("AU10", "AU12", "AU13", "AU14", "AU15", "AU16", "AU17", "AU20", "AU
 
 def _snapshot_controls(model: FaceModel) -> np.ndarray:
     """(nsnap, ncontrol) control vectors whose full equilibria span the basis."""
-    from facejax.controls import CONTROL_NAMES, JAW_OPEN_MAX
-    from facejax.expressions import BASIC_EXPRESSIONS, au_controls, expression_controls
+    from facejax.face.controls import CONTROL_NAMES, JAW_OPEN_MAX
+    from facejax.face.expressions import BASIC_EXPRESSIONS, au_controls, expression_controls
 
     n = len(CONTROL_NAMES)
     muscles = [i for i, name in enumerate(CONTROL_NAMES) if i < model.muscles.nmuscle]
@@ -362,7 +362,7 @@ def build_basis(model: FaceModel, max_rank: int = 160, rtol: float = 2e-4,
     with the 116 the tolerance kept of the snapshots without the mouth's pairs, and noise-free
     fits of AU17 with the jaw open came back at 0.026 RMSE instead of 0.015 (0.008 with the
     pairs)."""
-    from facejax.controls import face_controls
+    from facejax.face.controls import face_controls
 
     dtype = model.rest.dtype
     # 60 Newton steps: with 16, the jaw's snapshots at 0.3 and 0.5 rad stopped 1.0 and 0.58 N
@@ -466,7 +466,7 @@ def subspace_error(model: FaceModel, rb: ReducedBasis, controls: np.ndarray,
                    vertices: np.ndarray) -> np.ndarray:
     """(n,) m: the largest distance between reduced and full equilibria over ``vertices`` for
     each control vector of ``controls`` (n, ncontrol)."""
-    from facejax.controls import face_controls
+    from facejax.face.controls import face_controls
 
     out = []
     for u in controls:

@@ -1,10 +1,10 @@
 """Backward Euler in the face's reduced subspace: frame-rate dynamics in real time.
 
-The full implicit step (:class:`facejax.integrate.ImplicitEuler`) solves for every lattice
+The full implicit step (:class:`facejax.face.integrate.ImplicitEuler`) solves for every lattice
 coordinate (40k on level 1) and costs ~0.3 s per 1/30 s step on two cores. Real-time
 deformable simulation restricts the dynamics to a low-dimensional subspace instead
 (Barbič & James 2005, "Real-time subspace integration for St. Venant–Kirchhoff deformable
-models"): here the subspace of :mod:`facejax.reduced`, the static responses of every control,
+models"): here the subspace of :mod:`facejax.face.reduced`, the static responses of every control,
 
     x(q, c) = carry(origin + Φ q, pose(c)),
 
@@ -34,7 +34,7 @@ elements, a smile's skin 4.1 mm off the exact step; the energies on x, y, z comp
 compilation).
 
 What the subspace cannot do: deformations outside the span of the snapshots (an arbitrary
-external push) are projected away; :func:`facejax.reduced.subspace_error` measures the span.
+external push) are projected away; :func:`facejax.face.reduced.subspace_error` measures the span.
 """
 
 from __future__ import annotations
@@ -47,8 +47,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from facejax.controls import NCONTROL, face_controls
-from facejax.face import (
+from facejax.face.controls import NCONTROL, face_controls
+from facejax.face.integrate import _MAX_HALVINGS, Integrator, step_dissipation
+from facejax.face.model import (
     Controls,
     FaceModel,
     FaceState,
@@ -57,8 +58,7 @@ from facejax.face import (
     kinematic_pose,
     potential_energy,
 )
-from facejax.integrate import _MAX_HALVINGS, Integrator, step_dissipation
-from facejax.reduced import ReducedBasis, carry, coupling_columns, snapshot_count, uncarry
+from facejax.face.reduced import ReducedBasis, carry, coupling_columns, snapshot_count, uncarry
 
 
 class ReducedImplicitEuler(Integrator):
@@ -136,7 +136,7 @@ class ReducedImplicitEuler(Integrator):
 
 def mode_turn(model: FaceModel, controls: Controls):
     """``(cos, sin, axis)``: each free node's rotation with the mandible under ``controls``
-    ((nfree,), (nfree,), (3,)), the rotation :func:`facejax.reduced.carry` gives its
+    ((nfree,), (nfree,), (3,)), the rotation :func:`facejax.face.reduced.carry` gives its
     displacements."""
     _, axis = _hinge(model)
     angle = controls.jaw * jnp.tile(model.mandible, model.nlayer)
@@ -259,8 +259,8 @@ def _solve_step_jvp(opts, primals, tangents):
 
 def _control_range(model: FaceModel) -> np.ndarray:
     """(nmuscle + 3,) the upper bound of each control of :func:`control_stiffness`, in the
-    order of :func:`facejax.reduced.coupling_columns` (the muscles, then jaw and lids)."""
-    from facejax.controls import control_bounds
+    order of :func:`facejax.face.reduced.coupling_columns` (the muscles, then jaw and lids)."""
+    from facejax.face.controls import control_bounds
 
     return control_bounds()[1][coupling_columns(model)]
 
@@ -276,7 +276,7 @@ def control_stiffness(model: FaceModel, rb: ReducedBasis, on_control=None) -> np
     alone (the muscles, ``jaw_open``, ``eyelid_close_l``/``_r``) at half and full range, less
     the neutral one (host side; two reduced solves and Hessians per control, ~1 s each on
     level 1). ``on_control()`` ticks progress once per control."""
-    from facejax.reduced import ReducedSolver, reduced_hessian, solve_reduced
+    from facejax.face.reduced import ReducedSolver, reduced_hessian, solve_reduced
 
     dtype = rb.origin.dtype
     hess = eqx.filter_jit(reduced_hessian)
@@ -343,7 +343,7 @@ def load_or_build_control_stiffness(model: FaceModel, rb: ReducedBasis, on_contr
     import hashlib
 
     from facejax.atomic import load_or_build
-    from facejax.reduced import cache_dir, model_key
+    from facejax.face.reduced import cache_dir, model_key
 
     if not cache:
         return control_stiffness(model, rb, on_control)

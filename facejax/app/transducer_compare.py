@@ -81,9 +81,9 @@ def scaled_observer(cfg, obs, scale=FACE_SCALE):
     generic basis mapped by the same scaling (re-orthonormalised) around its own rest state."""
     import jax.numpy as jnp
 
-    import facejax.reduced as R
-    from facejax.commands.face import load_spec
-    from facejax.face import build_face_model
+    import facejax.face.reduced as R
+    from facejax.app.commands.face import load_spec
+    from facejax.face.model import build_face_model
     from facejax.fit.observe import Observer
     from facejax.tissue.lattice import build_lattice
 
@@ -230,8 +230,8 @@ def run_gradient(obs, uv, pose, settings, u0=None):
 
 def trained_transducer(cfg, obs, out: Path, progress):
     """``fit.transducer`` when set, else one trained now into ``out/transducer``."""
+    from facejax.app.transducer_train import train_into
     from facejax.transducer.model import check_points, load_transducer
-    from facejax.transducer.pipeline import train_into
 
     if cfg.fit.transducer is not None:
         tr = load_transducer(cfg.fit.transducer)
@@ -251,9 +251,9 @@ def compare_into(out: Path, cfg, progress=None, settings: CompareSettings | None
     transducer (trained unless ``fit.transducer``), comparison.csv, comparison.md,
     comparison.png, summary.json. ``settings`` default: ``cfg.compare``'s. Returns the
     metrics."""
+    from facejax.app.transducer_train import build_observer
     from facejax.atomic import write_json, write_text
     from facejax.fit.frame import FitSettings
-    from facejax.transducer.pipeline import build_observer
 
     settings = cfg.compare.settings() if settings is None else settings
     t_all = time.perf_counter()

@@ -20,11 +20,10 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from facejax.controls import face_controls, face_controls_sequence
 from facejax.errors import FacejaxError
-from facejax.expressions import Timeline
-from facejax.face import Controls, FaceModel, FaceState, skin_positions
-from facejax.integrate import (
+from facejax.face.controls import face_controls, face_controls_sequence
+from facejax.face.expressions import Timeline
+from facejax.face.integrate import (
     EquilibriumSolver,
     ExplicitEuler,
     ImplicitEuler,
@@ -32,6 +31,7 @@ from facejax.integrate import (
     simulate,
     stable_time_step,
 )
+from facejax.face.model import Controls, FaceModel, FaceState, skin_positions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,15 +59,18 @@ def make_integrator(model: FaceModel, name: str, fps: float, substeps: int = 1,
                     reduced_iterations: int = 1, on_progress=None):
     """(integrator, substeps) for frame rate ``fps``: implicit Euler at the frame step split
     into ``substeps``; ``reduced``, the same in the face's reduced subspace
-    (:mod:`facejax.reduced_dynamics`; its basis and control stiffness are built on first use
+    (:mod:`facejax.face.reduced_dynamics`; its basis and control stiffness are built on first use
     and cached, ``on_progress()`` ticking ``reduced_dynamics.build_steps`` times); or explicit Euler
     at the largest stable step that divides the frame evenly (at least ``substeps`` of them).
     The Newton/CG options are the implicit one's, ``reduced_iterations`` the reduced one's
     Newton iterations per step."""
     frame_dt = 1.0 / fps
     if name == "reduced":
-        from facejax.reduced import load_or_build_basis
-        from facejax.reduced_dynamics import load_or_build_control_stiffness, reduced_integrator
+        from facejax.face.reduced import load_or_build_basis
+        from facejax.face.reduced_dynamics import (
+            load_or_build_control_stiffness,
+            reduced_integrator,
+        )
 
         rb = load_or_build_basis(model, on_snapshot=on_progress)
         stiffness = load_or_build_control_stiffness(model, rb, on_control=on_progress)

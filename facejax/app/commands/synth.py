@@ -3,12 +3,12 @@
 ``facejax synth TIMELINE.toml --out DIR [--head-motion none|nod|shake|turn|random]
 [--head-amplitude DEG] [--noise SIGMA] [--size W H] [--fps F] [--duration S] [--light NAME]
 [--light-azimuth DEG] [--light-elevation DEG] [--level N | --mesh ...] [--seed N] [--lossless]``
-simulates the timeline (format: :mod:`facejax.expressions`), renders every frame (texture, eyes
+simulates the timeline (format: :mod:`facejax.face.expressions`), renders every frame (texture, eyes
 following the gaze controls, the rigid head motion folded into the camera), adds Gaussian image
 noise and writes a clip folder that ``facejax track`` reads:
 
   video.mp4              the clip (MPEG-4 'mp4v'); with --lossless also video.mkv (FFV1, exact)
-  camera.json            intrinsics and extrinsics (facejax.vision.camera.camera_to_json)
+  camera.json            intrinsics and extrinsics (facejax.render.camera.camera_to_json)
   clip.json              point ids -> mesh vertices, size, fps, face (facejax.vision.tracks_io)
   face_neutral.ply       the face's neutral skin in this clip (rest under gravity, frame 0),
                          the model `facejax track` starts from
@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facejax.commands.common import integer_arg, number_arg
+from facejax.app.outputs import integer_arg, number_arg
 from facejax.errors import FacejaxError
 
 DEFAULT_OUT = "results/synth"
@@ -47,7 +47,7 @@ OSCILLATION_PERIOD_S = 1.5  # nod and shake
 # Key-light presets: (azimuth, elevation) degrees of the key light seen from the face (azimuth
 # toward image right, elevation up; (0, 0) = from the camera), and fill/ambient levels.
 LIGHTS = {
-    "default": None,  # facejax.render.Light() as is: key from the upper left
+    "default": None,  # facejax.render.raster.Light() as is: key from the upper left
     "frontal": {"azimuth": 0.0, "elevation": 10.0},
     "left": {"azimuth": -55.0, "elevation": 20.0},
     "right": {"azimuth": 55.0, "elevation": 20.0},
@@ -64,7 +64,7 @@ NEUTRAL_MESH = "face_neutral.ply"  # read by facejax track beside clip.json
 
 
 def register(subparsers) -> None:
-    from facejax.commands.face import add_face_arguments
+    from facejax.app.commands.face import add_face_arguments
 
     p = subparsers.add_parser(
         "synth", help="render a synthetic face clip with its ground truth",
@@ -149,8 +149,8 @@ def head_motion(kind: str, amplitude_deg: float, times, seed: int = 0,
 
 def make_light(preset: str = "default", azimuth: float | None = None,
                elevation: float | None = None):
-    """A :class:`facejax.render.Light` from a preset and an optional key-light direction."""
-    from facejax.render import Light
+    """A :class:`facejax.render.raster.Light` from a preset and an optional key-light direction."""
+    from facejax.render.raster import Light
 
     if preset not in LIGHTS:
         raise FacejaxError(f"--light must be one of {', '.join(LIGHTS)}, got {preset!r}")
@@ -189,7 +189,7 @@ def add_noise(frame: np.ndarray, sigma: float, rng) -> np.ndarray:
 
 def truth_2d(camera, skin: np.ndarray, landmark_vertices, poses) -> np.ndarray:
     """(nframe, n, 2) pixels: the landmark vertices of every frame through camera and pose."""
-    from facejax.vision.camera import posed_camera, project
+    from facejax.render.camera import posed_camera, project
 
     lv = np.asarray(landmark_vertices)
     return np.stack([np.asarray(project(posed_camera(camera, p[:3], p[3:]), x[lv]), float)
@@ -198,8 +198,8 @@ def truth_2d(camera, skin: np.ndarray, landmark_vertices, poses) -> np.ndarray:
 
 def visibility(camera, face, skin: np.ndarray, landmark_vertices, poses) -> np.ndarray:
     """(nframe, n) bool: landmark vertices the renderer sees (not behind the face)."""
-    from facejax.render import Mesh, Renderer
-    from facejax.vision.camera import posed_camera
+    from facejax.render.camera import posed_camera
+    from facejax.render.raster import Mesh, Renderer
 
     lv = np.asarray(landmark_vertices)
     out = []
@@ -212,7 +212,7 @@ def visibility(camera, face, skin: np.ndarray, landmark_vertices, poses) -> np.n
 def render_frames(renderer, controls: np.ndarray, skin: np.ndarray, poses: np.ndarray,
                   noise: float = 0.0, seed: int = 0, tick=None) -> list[np.ndarray]:
     """Render every frame (gaze from the controls, head pose folded into the camera) + noise."""
-    from facejax.controls import CONTROL_NAMES
+    from facejax.face.controls import CONTROL_NAMES
 
     gi = CONTROL_NAMES.index("gaze_yaw")
     gp = CONTROL_NAMES.index("gaze_pitch")
@@ -230,7 +230,7 @@ def render_frames(renderer, controls: np.ndarray, skin: np.ndarray, poses: np.nd
 def write_truth(folder: Path, model, face, clip, landmark_vertices, uv, poses) -> None:
     """truth/: activations.csv, muscle_activation.csv, landmarks3d.csv, landmarks2d.csv,
     head_pose.csv."""
-    from facejax.commands.simulate import write_clip_tables
+    from facejax.app.commands.simulate import write_clip_tables
     from facejax.vision.tracks_io import write_head_pose_csv
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -254,18 +254,18 @@ def write_clip_folder(folder: Path, built, clip, spec: dict, fps: float, size, p
                       tick=None, extra_config: dict | None = None, fourcc: str = "mp4v",
                       supersample: int = 2, sheet: bool = True,
                       integrator: str = "implicit") -> dict:
-    """Render ``clip`` (a :class:`facejax.simulation.Clip` of ``built``'s model, rolled out with
-    ``integrator``) into ``folder`` (created) as ``facejax synth`` does: video.mp4 in codec
+    """Render ``clip`` (a :class:`facejax.face.simulation.Clip` of ``built``'s model, rolled out
+    with ``integrator``) into ``folder`` (created) as ``facejax synth`` does: video.mp4 in codec
     ``fourcc`` rendered at ``supersample`` times the size per axis, contact_sheet.png with
     ``sheet``; returns the summary (also written)."""
+    from facejax.app.commands.simulate import clip_summary
+    from facejax.app.outputs import versions, write_png
     from facejax.atomic import write_json
-    from facejax.commands.common import versions, write_png
-    from facejax.commands.simulate import clip_summary
-    from facejax.render import contact_sheet
-    from facejax.scene import FaceRenderer
+    from facejax.render.camera import camera_to_json, rodrigues
+    from facejax.render.raster import contact_sheet
+    from facejax.render.scene import FaceRenderer
     from facejax.vision import track as T
     from facejax.vision import tracks_io as io
-    from facejax.vision.camera import camera_to_json, rodrigues
     from facejax.vision.video import write_video
 
     w, h = size
@@ -327,13 +327,13 @@ def write_clip_folder(folder: Path, built, clip, spec: dict, fps: float, size, p
 
 def simulate_clip(built, timeline, fps: float, duration: float, on_chunk=None):
     """The rollout of ``timeline`` on ``built.model`` (implicit Euler at the frame step)."""
-    from facejax.simulation import rollout_timeline
+    from facejax.face.simulation import rollout_timeline
 
     try:
         return rollout_timeline(built.model, timeline, fps, duration, "implicit",
                                 on_chunk=on_chunk)
     except (RuntimeError, ValueError) as err:
-        from facejax.commands.common import diverged
+        from facejax.app.outputs import diverged
 
         raise diverged(err) from None
 
@@ -343,8 +343,8 @@ def simulate_clip(built, timeline, fps: float, duration: float, on_chunk=None):
 
 def _validate(args):
     """Every check that needs no simulation: (spec, timeline, fps, duration, light)."""
-    from facejax.commands.face import face_spec
-    from facejax.expressions import load_timeline
+    from facejax.app.commands.face import face_spec
+    from facejax.face.expressions import load_timeline
 
     spec = face_spec(args)
     w, h = args.size
@@ -387,9 +387,9 @@ def _validate(args):
 def cmd_synth(args) -> int:
     from rich.console import Console
 
+    from facejax.app.commands.face import build
+    from facejax.app.outputs import check_out, progress
     from facejax.atomic import atomic_path
-    from facejax.commands.common import check_out, progress
-    from facejax.commands.face import build
 
     spec, tl, fps, duration, light = _validate(args)
     out = Path(args.out)

@@ -4,7 +4,7 @@
 tissue columns ride on the globe, and the lid's tissue is carried by its stiff tarsal plate. So
 ``eyelid_close = c`` moves the bone nodes under each lid by ``c · shift`` and pulls the lid's
 tissue nodes toward ``rest + c · shift`` with a stiffness ``c · lid_k``
-(:func:`facejax.face.eyelid_energy`), where ``shift`` carries
+(:func:`facejax.face.model.eyelid_energy`), where ``shift`` carries
 the upper-lid margin down to a meeting line a fifth of the way up the opening and the lower-lid
 margin up to it, fading smoothly (cos²) to zero at the lid crease above and the lid-cheek
 junction below. The shift follows the margins' 3D curves, so the closed lid keeps the globe's
@@ -101,12 +101,12 @@ def pupil_centres(face: FaceMesh, yaw: float = 0.0, pitch: float = 0.0) -> np.nd
 
 
 def eye_meshes(face: FaceMesh, yaw: float = 0.0, pitch: float = 0.0, transform=None) -> list:
-    """Renderable eyeballs (:func:`facejax.render.eye_sphere`) looking along the gaze.
+    """Renderable eyeballs (:func:`facejax.render.raster.eye_sphere`) looking along the gaze.
 
     transform: optional (R (3, 3), t (3,)) rigid head pose applied to the eyes.
     Empty for a face without canthus landmarks.
     """
-    from facejax.render import eye_sphere
+    from facejax.render.raster import eye_sphere
 
     need = [f"{c}canthion_{side}" for c in ("endo", "exo") for side in SIDES]
     if not all(k in face.landmarks for k in need):

@@ -12,17 +12,17 @@ import os
 import sys
 
 # Command modules, each exposing register(subparsers); imported when the parser is built, so
-# importing facejax.cli stays cheap.
+# importing facejax.app.cli stays cheap.
 COMMAND_MODULES = (
-    "facejax.commands.face",
-    "facejax.commands.simulate",
-    "facejax.commands.synth",
-    "facejax.neck.cli",
-    "facejax.commands.track",
-    "facejax.commands.fit",
-    "facejax.commands.transducer",
-    "facejax.commands.config",
-    "facejax.commands.run",
+    "facejax.app.commands.face",
+    "facejax.app.commands.simulate",
+    "facejax.app.commands.synth",
+    "facejax.app.commands.neck",
+    "facejax.app.commands.track",
+    "facejax.app.commands.fit",
+    "facejax.app.commands.transducer",
+    "facejax.app.commands.config",
+    "facejax.app.commands.run",
 )
 
 

@@ -77,13 +77,13 @@ def dict_from_vector(vec) -> dict[str, float]:
 
 
 def face_controls(model, vec):
-    """The :class:`~facejax.face.Controls` of a control vector (jax; traceable).
+    """The :class:`~facejax.face.model.Controls` of a control vector (jax; traceable).
 
     vec: (ncontrol,) in :data:`CONTROL_NAMES` order. External forces are zero.
     """
     import jax.numpy as jnp
 
-    from facejax.face import Controls
+    from facejax.face.model import Controls
 
     vec = jnp.asarray(vec, model.rest.dtype)
     c = Controls.zeros(model)
@@ -94,7 +94,7 @@ def face_controls(model, vec):
 
 
 def face_controls_sequence(model, vecs):
-    """:class:`~facejax.face.Controls` with a leading frame axis from (nframe, ncontrol)."""
+    """:class:`~facejax.face.model.Controls` with a leading frame axis from (nframe, ncontrol)."""
     import jax
 
     return jax.vmap(lambda v: face_controls(model, v))(vecs)

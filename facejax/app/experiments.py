@@ -45,7 +45,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from facejax.commands.common import NullProgress
+from facejax.app.outputs import NullProgress
 from facejax.config import (
     Config,
     apply_overrides,
@@ -105,7 +105,7 @@ def environment() -> dict:
 
     import jax
 
-    from facejax.commands.common import versions
+    from facejax.app.outputs import versions
 
     env = {"versions": versions(), "python": sys.version.split()[0],
            "platform": platform.platform(), "machine": platform.machine(),
@@ -140,7 +140,7 @@ def _package_version(name: str) -> str | None:
 
 def kind_of(cfg: Config, source: str = "config") -> Kind:
     """The registered function of ``cfg.experiment.command`` (a one-line error otherwise)."""
-    import facejax.commands.transducer  # noqa: F401  (registers the train and compare kinds)
+    import facejax.app.commands.transducer  # noqa: F401  (registers the train and compare kinds)
 
     name = cfg.experiment.command
     if name is None:
@@ -208,8 +208,8 @@ def run(cfg: Config, out: str | os.PathLike, force: bool = False, progress=None,
     Returns the metrics (a sweep: ``{"points": n, "summary": [rows]}``). An existing ``out`` is
     replaced only when empty or an earlier facejax results folder, unless ``force``.
     """
+    from facejax.app.outputs import check_out
     from facejax.atomic import atomic_path, write_json
-    from facejax.commands.common import check_out
 
     out = Path(out)
     if cfg.sweep.axes:
@@ -299,8 +299,8 @@ def _finished(folder: Path) -> dict | None:
 def run_sweep(cfg: Config, out: Path, force: bool = False, progress=None,
               source: str = "config") -> dict:
     """Run every point of ``cfg.sweep`` (see the module docstring); resumes a killed run."""
+    from facejax.app.outputs import check_out
     from facejax.atomic import atomic_path, write_json, write_text
-    from facejax.commands.common import check_out
 
     configs = sweep_configs(cfg, source)
     for c in configs:
@@ -370,7 +370,7 @@ def _path(key: str, value: str | None, what: str, kind: str) -> Path:
 
 
 def _timeline(cfg: Config, kind: str):
-    from facejax.expressions import expression_timeline, load_timeline
+    from facejax.face.expressions import expression_timeline, load_timeline
 
     e = cfg.experiment
     if e.expression is not None:
@@ -383,12 +383,12 @@ def _timeline(cfg: Config, kind: str):
 
 def build_face(cfg: Config):
     """The face, lattice and model of ``cfg`` (face, tissue and muscles sections): a
-    :class:`facejax.commands.face.Built`."""
+    :class:`facejax.app.commands.face.Built`."""
     import numpy as np
 
-    from facejax.commands.face import Built, face_spec, load_spec
-    from facejax.face import build_face_model
-    from facejax.integrate import stable_time_step
+    from facejax.app.commands.face import Built, face_spec, load_spec
+    from facejax.face.integrate import stable_time_step
+    from facejax.face.model import build_face_model
     from facejax.tissue.lattice import build_lattice
 
     f = cfg.face
@@ -419,7 +419,7 @@ def build_face(cfg: Config):
 
 @dataclasses.dataclass
 class _Args:
-    """The face options of the face commands (``facejax.commands.face.face_spec`` reads them)."""
+    """The face options of the face commands (read by ``facejax.app.commands.face.face_spec``)."""
 
     level: int | None = None
     mesh: str | None = None
@@ -430,8 +430,8 @@ class _Args:
 def _rollout(b, tl, cfg: Config, progress, kind: str):
     """The rollout of ``tl`` with ``[integrator]``: its stepper, and its equilibrium options
     for the neutral start."""
-    from facejax.commands.common import rollout_integrator
-    from facejax.simulation import neutral_state, rollout_timeline
+    from facejax.app.outputs import rollout_integrator
+    from facejax.face.simulation import neutral_state, rollout_timeline
 
     fps, duration = cfg.video.fps, cfg.video.duration
     nframe = int(round(duration * fps))
@@ -445,13 +445,13 @@ def _rollout(b, tl, cfg: Config, progress, kind: str):
         return rollout_timeline(b.model, tl, fps, duration, integrator,
                                 start=start, on_chunk=lambda n: progress.advance(task, n))
     except (RuntimeError, ValueError) as err:
-        from facejax.commands.common import diverged
+        from facejax.app.outputs import diverged
 
         raise diverged(err) from None
 
 
 def _clip_metrics(b, clip, fps: float) -> dict:
-    from facejax.commands.simulate import clip_summary
+    from facejax.app.commands.simulate import clip_summary
 
     s = clip_summary(b, clip, fps, "", {})
     fig = s.pop("model")
@@ -525,8 +525,8 @@ def kind_simulate(cfg: Config, out: Path, progress) -> dict:
     (``camera.width`` pixels square, ``video.fourcc``, ``video.supersample``, the landmarks
     drawn with ``video.overlay_landmarks``); with ``output.contact_sheet`` contact_sheet.png;
     face_final.EXT for each of ``output.meshes``; with ``output.plots`` displacement.png."""
+    from facejax.app.commands.simulate import clip_summary, write_clip_media, write_clip_tables
     from facejax.atomic import write_json
-    from facejax.commands.simulate import clip_summary, write_clip_media, write_clip_tables
 
     tl = _timeline(cfg, "simulate")
     size = cfg.camera.width
@@ -577,7 +577,7 @@ def kind_synth(cfg: Config, out: Path, progress) -> dict:
     ``video.supersample``, the rollout of ``[integrator]``. Files: video.mp4, camera.json,
     clip.json, face_neutral.ply, truth/, summary.json; with ``output.contact_sheet``
     contact_sheet.png."""
-    from facejax.commands import synth as S
+    from facejax.app.commands import synth as S
 
     tl = _timeline(cfg, "synth")
     v = cfg.video
@@ -630,7 +630,7 @@ def kind_track(cfg: Config, out: Path, progress) -> dict:
     features.csv, head_pose.csv, features.json, overlay.mp4, confidence.png."""
     import argparse
 
-    from facejax.commands import track as TR
+    from facejax.app.commands import track as TR
 
     video = _path("experiment.input", cfg.experiment.input, "a video file", "track")
     t = cfg.tracking
@@ -705,7 +705,7 @@ def kind_fit(cfg: Config, out: Path, progress) -> dict:
     resynthesis.mp4)."""
     import argparse
 
-    from facejax.commands.fit import _track_video, fit_into
+    from facejax.app.commands.fit import _track_video, fit_into
     from facejax.fit.frame import FitSettings
 
     f = cfg.fit
@@ -742,7 +742,7 @@ def kind_neck_simulate(cfg: Config, out: Path, progress) -> dict:
     """Simulate the neck of ``[neck]`` as ``facejax neck simulate``. Files: bodies.csv,
     activations.csv, summary.json; with ``output.video`` neck.mp4; with ``output.plots``
     skull.png (skull rotation and mean activation over time)."""
-    from facejax.neck.cli import simulate_into
+    from facejax.app.commands.neck import simulate_into
 
     neck = cfg.neck.as_dict()
     task = progress.add_task("neck simulate", total=3 + cfg.output.video)
@@ -803,7 +803,7 @@ def kind_neck_fit(cfg: Config, out: Path, progress) -> dict:
     head_pose.csv, or time + skull orientation columns) as ``facejax neck fit`` (poses relative
     to the first frame). Files: activations/excitations/forces CSV and .sto, residuals.csv,
     summary.json."""
-    from facejax.neck.cli import fit_into
+    from facejax.app.commands.neck import fit_into
 
     poses = _path("experiment.input", cfg.experiment.input, "a head-pose CSV", "neck_fit")
     task = progress.add_task("neck fit: static optimisation", total=2)

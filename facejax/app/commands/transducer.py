@@ -6,7 +6,7 @@
 The ``[transducer]`` section of the config holds the keys (network, optimiser, sampler,
 samples, pose range, noise; ``dataset`` trains on an existing file); ``face``, ``tissue``,
 ``muscles`` and ``camera`` give the observer. An interrupted generation resumes when the same
-command runs again. The folder layout: :mod:`facejax.transducer.pipeline`. Importing this
+command runs again. The folder layout: :mod:`facejax.app.transducer_train`. Importing this
 module also registers the ``train`` and ``compare`` kinds of ``facejax run``.
 """
 
@@ -18,7 +18,7 @@ from facejax.errors import FacejaxError
 
 
 def register(subparsers) -> None:
-    from facejax.commands.common import positive_integer
+    from facejax.app.outputs import positive_integer
 
     p = subparsers.add_parser(
         "transducer", help="the learned baseline: train an MLP from features to controls",
@@ -64,9 +64,9 @@ def _config(args):
 def cmd_train(args) -> int:
     from rich.console import Console
 
+    from facejax.app.outputs import check_out, progress
+    from facejax.app.transducer_train import train_into
     from facejax.atomic import atomic_path
-    from facejax.commands.common import check_out, progress
-    from facejax.transducer.pipeline import train_into
 
     cfg = _config(args)
     out = Path(args.out)
@@ -85,9 +85,9 @@ def cmd_train(args) -> int:
 def cmd_generate(args) -> int:
     from rich.console import Console
 
-    from facejax.commands.common import progress
+    from facejax.app.outputs import progress
+    from facejax.app.transducer_train import build_observer, generate, generator_of
     from facejax.transducer.data import save_dataset
-    from facejax.transducer.pipeline import build_observer, generate, generator_of
 
     cfg = _config(args)
     out = Path(args.out)
@@ -111,7 +111,7 @@ def cmd_generate(args) -> int:
 
 def _register_kinds() -> None:
     try:
-        from facejax.experiments import register_kind
+        from facejax.app.experiments import register_kind
     except ImportError:  # no runner in this checkout
         return
 
@@ -119,15 +119,15 @@ def _register_kinds() -> None:
         """Train a transducer as ``facejax transducer train`` (the [transducer] section; face,
         tissue, muscles, camera). Files: the transducer folder's (transducer.eqx/.json,
         dataset.npz/.json, history.csv, training_curve.png, summary.json)."""
-        from facejax.transducer.pipeline import train_into
+        from facejax.app.transducer_train import train_into
 
         return train_into(out, cfg, progress)
 
     def kind_compare(cfg, out, progress) -> dict:
         """Transducer vs gradient vs hybrid fitting on in- and out-of-distribution clips
-        (facejax.transducer.compare). Files: comparison.csv, comparison.md, comparison.png,
+        (facejax.app.transducer_compare). Files: comparison.csv, comparison.md, comparison.png,
         the trained transducer in transducer/."""
-        from facejax.transducer.compare import compare_into
+        from facejax.app.transducer_compare import compare_into
 
         return compare_into(out, cfg, progress)
 

@@ -11,7 +11,7 @@ A training folder (also a transducer folder, :func:`facejax.transducer.load_tran
   config.toml, config.json          the resolved config
 
 Generation chunks live in ``<cache>/transducer-chunks/<key>/`` (see
-:func:`facejax.reduced.cache_dir`; the key hashes the generator config and the observer) until
+:func:`facejax.face.reduced.cache_dir`; the key hashes the generator config and the observer) until
 the dataset is complete, so an interrupted ``train`` or ``generate`` resumes there.
 """
 
@@ -38,9 +38,9 @@ def build_observer(cfg, progress=None, face=None, description: str = "transducer
     the camera section, and the 68 iBUG + 98 skin feature points (80 spread, 18 on muscles)."""
     import jax.numpy as jnp
 
-    from facejax.experiments import build_face
+    from facejax.app.experiments import build_face
+    from facejax.face.reduced import load_or_build_basis, snapshot_count
     from facejax.fit.observe import Observer
-    from facejax.reduced import load_or_build_basis, snapshot_count
     from facejax.vision.track import default_landmark_vertices
 
     task = progress.add_task(f"{description}: building the face", total=1) \
@@ -61,7 +61,7 @@ def build_observer(cfg, progress=None, face=None, description: str = "transducer
 
 def chunk_folder(gen, obs) -> Path:
     """Where the chunks of ``gen`` through ``obs`` are kept until the dataset is complete."""
-    from facejax.reduced import cache_dir
+    from facejax.face.reduced import cache_dir
     from facejax.transducer.data import observer_identity
 
     stamp = json.dumps({"generator": gen.as_dict(), "observer": observer_identity(obs)},

@@ -38,7 +38,7 @@ import math
 import time
 from pathlib import Path
 
-from facejax.commands.common import (
+from facejax.app.outputs import (
     check_out,
     compiled,
     diverged,
@@ -146,8 +146,8 @@ def build(spec: dict, dtype=None) -> Built:
     """Face, lattice, model and stable explicit step, with wall times."""
     import numpy as np
 
-    from facejax.face import build_face_model
-    from facejax.integrate import stable_time_step
+    from facejax.face.integrate import stable_time_step
+    from facejax.face.model import build_face_model
     from facejax.tissue.lattice import TissueParams, build_lattice
 
     times = {}
@@ -166,10 +166,10 @@ def build(spec: dict, dtype=None) -> Built:
 
 
 def build_with_basis(spec: dict, prog=None):
-    """(:class:`Built`, :class:`~facejax.reduced.ReducedBasis`): the face's model and its
+    """(:class:`Built`, :class:`~facejax.face.reduced.ReducedBasis`): the face's model and its
     reduced basis (built once per face, a few minutes on level 0, then cached on disk), with
     a progress task on ``prog`` when given."""
-    from facejax.reduced import load_or_build_basis, snapshot_count
+    from facejax.face.reduced import load_or_build_basis, snapshot_count
 
     b = build(spec)
     n = snapshot_count(b.model)
@@ -350,14 +350,14 @@ def cmd_demo(args) -> int:
     import numpy as np
     from rich.console import Console
 
-    from facejax.face import Controls, FaceState, skin_positions
-    from facejax.integrate import (
+    from facejax.face.integrate import (
         ImplicitEuler,
         check_time_step,
         constant_controls,
         equilibrium,
         simulate,
     )
+    from facejax.face.model import Controls, FaceState, skin_positions
 
     spec = face_spec(args)
     if not (math.isfinite(args.duration) and args.duration > 0):
@@ -390,7 +390,7 @@ def cmd_demo(args) -> int:
         integ = ImplicitEuler(dt)
         check_time_step(model, integ)
         controls = Controls.zeros(model)
-        from facejax.simulation import chunk_length
+        from facejax.face.simulation import chunk_length
 
         chunk = chunk_length(nframe)
         ctrl = constant_controls(controls, chunk)
@@ -453,7 +453,7 @@ def cmd_demo(args) -> int:
             timings["write_s"] = time.perf_counter() - t
             prog.update(task, total=1, completed=1)
             if not args.no_fit:
-                from facejax.commands.fit import inverse_demo
+                from facejax.app.commands.fit import inverse_demo
 
                 t = time.perf_counter()
                 (tmp / "inverse").mkdir()
@@ -567,7 +567,7 @@ def _config(spec, b, integ, args, nframe, chunk) -> dict:
         "frames": int(nframe),
         "chunk_frames": int(chunk),
         "controls": "zeros (no external load, jaw closed): gravity only, skull fixed",
-        "equilibrium": "facejax.integrate.equilibrium with its default solver, from rest",
+        "equilibrium": "facejax.face.integrate.equilibrium with its default solver, from rest",
         "dtype": str(np.asarray(b.model.rest).dtype),
         "video_panel_px": int(args.size),
         "versions": versions(),
@@ -601,8 +601,8 @@ def _nice_max(v: float) -> float:
 
 def _expression_tour(model, neutral, args, prog) -> dict:
     """Each basic expression's onset from the neutral face: ``{name: Clip}``."""
-    from facejax.expressions import BASIC_EXPRESSIONS, expression_timeline
-    from facejax.simulation import rollout_timeline
+    from facejax.face.expressions import BASIC_EXPRESSIONS, expression_timeline
+    from facejax.face.simulation import rollout_timeline
 
     n = int(round(args.expression_duration * args.expression_fps))
     task = prog.add_task(f"six basic expressions, {n} frames each",
@@ -626,8 +626,8 @@ def _write_expression_media(tmp: Path, face, clips: dict, args) -> None:
     import cv2
     import numpy as np
 
-    from facejax.render import contact_sheet
-    from facejax.scene import FaceRenderer
+    from facejax.render.raster import contact_sheet
+    from facejax.render.scene import FaceRenderer
     from facejax.vision.video import write_video
 
     renderer = FaceRenderer(face, args.size, args.size)
@@ -653,7 +653,7 @@ def _write_media(tmp: Path, face, frames, times, eq_skin, args, tick) -> None:
 
     from facejax.mesh import save_mesh
     from facejax.mesh.preview import write_previews
-    from facejax.render import contact_sheet
+    from facejax.render.raster import contact_sheet
     from facejax.vision.video import write_video
 
     rest = frames[0]
@@ -783,8 +783,8 @@ class _FramePainter:
         import matplotlib
         import numpy as np
 
-        from facejax.render import Renderer
-        from facejax.vision.camera import frontal_camera
+        from facejax.render.camera import frontal_camera
+        from facejax.render.raster import Renderer
 
         self.face, self.size, self.vmax = face, size, vmax
         lo, hi = face.vertices.min(0), face.vertices.max(0)
@@ -795,7 +795,7 @@ class _FramePainter:
         cam = frontal_camera(size, size, distance=dist, fov_deg=fov, target=target)
         self.renderer = Renderer(cam, background=(245, 245, 245), supersample=2)
         self.cmap = matplotlib.colormaps[CMAP]
-        from facejax.eyes import eye_meshes
+        from facejax.face.eyes import eye_meshes
 
         self.eyes = eye_meshes(face)
         self.np = np
@@ -803,7 +803,7 @@ class _FramePainter:
     def __call__(self, skin, d_mm, t):
         import cv2
 
-        from facejax.render import Mesh
+        from facejax.render.raster import Mesh
 
         np, face, s, hh = self.np, self.face, self.size, self.HEADER
         tex = Mesh(skin, face.faces, uv=face.uv, texture=face.texture)

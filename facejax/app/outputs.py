@@ -123,7 +123,7 @@ def rollout_integrator(prog, model, kind: str, make, label: str = ""):
     are built (they tick only when not cached)."""
     if kind != "reduced":
         return make(None)
-    from facejax.reduced_dynamics import build_steps
+    from facejax.face.reduced_dynamics import build_steps
 
     total = build_steps(model)
     task = prog.add_task(f"{label}reduced basis and stiffness (cached after the first run)",

@@ -47,8 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
-from facejax.controls import CONTROL_NAMES, NCONTROL, clip_controls, control_index
 from facejax.errors import FacejaxError
+from facejax.face.controls import CONTROL_NAMES, NCONTROL, clip_controls, control_index
 from facejax.muscles.anatomy import BILATERAL
 
 # AU -> {muscle (bilateral base name) or control name: weight}, with a short FACS name.
