@@ -6,7 +6,7 @@
 
 Trains the config's transducer (``[transducer]``; or uses ``--transducer`` / ``fit.transducer``,
 a trained folder), then on each condition — in_distribution, unseen_au_pairs, other_face,
-wide_pose, more_noise (:mod:`facejax.app.transducer_compare`) — scores the transducer, the gradient
+wide_pose, more_noise (:mod:`facejax.transducer.compare`) — scores the transducer, the gradient
 fit (``[fit]``, :func:`facejax.fit.frame.fit_frames`) and the hybrid (the transducer's
 prediction as the fit's initial guess) on ``compare.frames`` synthetic clip frames with ground
 truth, and the transducer alone on ``compare.samples`` more (the flags override the config's
@@ -33,13 +33,12 @@ def main(argv=None) -> int:
     import warnings
 
     warnings.filterwarnings("ignore", message=".*[Jj][Aa][Xx]opt.*")
-    from rich.console import Console
+    from rich.progress import Progress
 
-    from facejax.app.outputs import check_out, progress
-    from facejax.app.transducer_compare import compare_into
-    from facejax.atomic import atomic_path, write_json, write_text
+    from facejax.atomic import atomic_folder, write_json, write_text
     from facejax.config import apply_overrides, config_to_dict, dump_toml, load_config
     from facejax.errors import FacejaxError
+    from facejax.transducer.compare import compare_into
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, metavar="DIR")
@@ -63,10 +62,10 @@ def main(argv=None) -> int:
         cfg = apply_overrides(cfg, {k: v for k, v in flags.items() if v is not None},
                               "compare_transducer.py flags")
         out = Path(args.out)
-        check_out(out, args.force)
-        console = Console(stderr=True)
-        with progress(console) as prog, atomic_path(out) as tmp:
-            tmp.mkdir(parents=True)
+        if out.exists() and any(out.iterdir()) and not args.force:
+            raise FacejaxError(f"--out {out} is not empty; choose another folder or pass "
+                               "--force to replace it")
+        with Progress() as prog, atomic_folder(out) as tmp:
             m = compare_into(tmp, cfg, prog)
             write_text(tmp / "config.toml", dump_toml(cfg))
             write_json(tmp / "config.json", config_to_dict(cfg))

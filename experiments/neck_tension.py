@@ -36,8 +36,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from facejax.app.commands.neck import build_model, load_config  # noqa: E402
-from facejax.atomic import atomic_path  # noqa: E402
+from facejax.atomic import atomic_folder  # noqa: E402
+from facejax.config import load_config  # noqa: E402
 from facejax.errors import FacejaxError  # noqa: E402
 from facejax.neck import control as C  # noqa: E402
 from facejax.neck import dynamics as D  # noqa: E402
@@ -89,7 +89,7 @@ def parse_tones(text: str) -> list[float]:
 def run_experiment(cfg: dict, tones: list[float]) -> dict:
     if cfg["target"] is None:
         raise FacejaxError("neck_tension: the config needs neck.target (flex, lat, axial, deg)")
-    model = build_model(cfg)
+    model = D.neck_from_config(cfg)
     dtype = model.dt.dtype
     steps = int(round(cfg["duration"] / cfg["dt"]))
     k0 = int(round(cfg["impulse_time"] / cfg["dt"]))
@@ -192,8 +192,7 @@ def write_outputs(out: Path, res: dict, cfg: dict, config_path: str) -> dict:
         "impulse_window_s": res["impulse_window_s"],
         "rows": rows,
     }
-    with atomic_path(out) as tmp:
-        tmp.mkdir(parents=True)
+    with atomic_folder(out) as tmp:
         with open(tmp / "deflection.csv", "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=list(rows[0]))
             w.writeheader()
@@ -240,7 +239,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, help="simulated seconds (overrides the config)")
     args = ap.parse_args(argv)
     try:
-        cfg = load_config(args.config)
+        cfg = load_config(args.config).neck.as_dict()
         if args.duration is not None:
             if not args.duration > 0:
                 raise FacejaxError(f"--duration must be > 0, got {args.duration}")

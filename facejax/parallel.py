@@ -26,6 +26,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 BATCH_AXIS = "batch"
@@ -103,7 +104,6 @@ def sharded_vmap(fn: Callable, *args, in_axes: int | None | Sequence[int | None]
     placed = [place(a, ax) for a, ax in zip(args, axes, strict=True)]
     out = _mapped(fn, axes)(*placed)
     if jax.process_count() > 1:  # not every shard is addressable here: gather, then trim
-        from jax.experimental import multihost_utils
 
         out = multihost_utils.process_allgather(out, tiled=True)
     return jax.tree.map(lambda x: x[:n] if eqx.is_array(x) else x, out)

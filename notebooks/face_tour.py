@@ -31,14 +31,12 @@ from pathlib import Path
 
 import matplotlib
 
+import facejax as fj  # before jax: it sets the XLA flags facejax needs
+
 try:
     get_ipython  # noqa: B018, F821 (defined in Jupyter)
 except NameError:
     matplotlib.use("Agg")  # a script run: figures go to files only
-
-from facejax.xla_flags import set_xla_cpu_flags
-
-set_xla_cpu_flags()  # before jax is imported
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
@@ -59,16 +57,12 @@ def save(fig, name):
 # ## The surface mesh and its landmarks
 
 # %%
-from facejax.mesh import generic_face  # noqa: E402
-from facejax.render.camera import project  # noqa: E402
-from facejax.render.scene import FaceRenderer  # noqa: E402
-
-face = generic_face(LEVEL)
+face = fj.generic_face(LEVEL)
 print(f"{face.name}: {face.nvert} vertices, {face.nface} triangles, {len(face.landmarks)} "
       "named landmarks")
-renderer = FaceRenderer(face, SIZE, SIZE)
+renderer = fj.FaceRenderer(face, SIZE, SIZE)
 neutral_img = renderer.render(face.vertices)
-uv = np.asarray(project(renderer.camera, face.vertices[face.ibug68]))
+uv = np.asarray(renderer.project(face.vertices[face.ibug68]))
 
 fig, axes = plt.subplots(1, 2, figsize=(10, 5), layout="constrained")
 axes[0].imshow(neutral_img)
@@ -93,12 +87,8 @@ save(fig, "mesh_landmarks.png")
 # follows the anatomy: thin over the forehead and nose, thick in the cheeks.
 
 # %%
-from facejax.face.model import build_face_model  # noqa: E402
-from facejax.tissue.lattice import LAYER_NAMES, TissueParams, build_lattice  # noqa: E402
-
-params = TissueParams()
-lattice = build_lattice(face, params)
-model = build_face_model(face, params, lattice=lattice)
+built = fj.build(face)
+lattice, model = built.lattice, built.model
 thick = np.asarray(lattice.thickness) * 1e3
 print(f"lattice: {model.nnode} nodes ({model.nfree} free), {len(lattice.spring_ij)} springs, "
       f"{len(lattice.prism_nodes)} prisms; thickness {thick.min():.1f}-{thick.max():.1f} mm")
@@ -115,7 +105,7 @@ axes[1].scatter(rest, k, s=1, alpha=0.3)
 axes[1].set_xlabel("spring rest length (mm)")
 axes[1].set_ylabel("spring stiffness (N/m)")
 axes[1].set_yscale("log")
-axes[1].set_title(f"{len(rest)} springs, layers: {', '.join(LAYER_NAMES)}")
+axes[1].set_title(f"{len(rest)} springs, layers: {', '.join(fj.LAYER_NAMES)}")
 save(fig, "tissue.png")
 
 # %% [markdown]
@@ -158,16 +148,13 @@ print("muscles:", ", ".join(mus.names))
 # the colour map shows how far the skin moved from the neutral rest state.
 
 # %%
-from facejax.face.expressions import expression_controls  # noqa: E402
-from facejax.face.integrate import EquilibriumSolver  # noqa: E402
-from facejax.face.simulation import static_pose  # noqa: E402
-
 names = ["happiness"] if SMALL else ["happiness", "sadness", "surprise", "fear", "anger",
                                      "disgust"]
 # small runs: a looser quasi-static solve (sub-0.1 mm here), enough for pictures
-solver = EquilibriumSolver(newton_steps=8, cg_rtol=1e-3, cg_max_steps=200) if SMALL else None
-neutral = static_pose(model, np.zeros_like(expression_controls("neutral")), solver=solver)
-posed = {n: static_pose(model, expression_controls(n), solver=solver) for n in names}
+solver = fj.EquilibriumSolver(newton_steps=8, cg_rtol=1e-3, cg_max_steps=200) if SMALL else None
+neutral = fj.static_pose(model, np.zeros_like(fj.expression_controls("neutral")),
+                         solver=solver)
+posed = {n: fj.static_pose(model, fj.expression_controls(n), solver=solver) for n in names}
 disp = {n: np.linalg.norm(x - neutral, axis=1) * 1e3 for n, x in posed.items()}
 top = max(d.max() for d in disp.values())
 fig, axes = plt.subplots(2, len(names) + 1, figsize=(2.6 * (len(names) + 1), 5.6),

@@ -41,26 +41,15 @@ from pathlib import Path
 
 import matplotlib
 
+import facejax as fj  # before jax: it sets the XLA flags facejax needs
+
 try:
     get_ipython  # noqa: B018, F821 (defined in Jupyter)
 except NameError:
     matplotlib.use("Agg")  # a script run: figures go to files only
 
-from facejax.xla_flags import set_xla_cpu_flags
-
-set_xla_cpu_flags()  # before jax is imported
-
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-
-from facejax.app.commands.face import build  # noqa: E402
-from facejax.app.commands.fit import observer_for  # noqa: E402
-from facejax.app.commands.synth import simulate_clip, write_clip_folder  # noqa: E402
-from facejax.face.expressions import timeline_from_dict  # noqa: E402
-from facejax.fit.frame import FitSettings, fit_frames  # noqa: E402
-from facejax.fit.io import read_features, read_truth  # noqa: E402
-from facejax.fit.observe import FIT_CONTROLS  # noqa: E402
-from facejax.fit.uncertainty import STD_LIMIT, frame_std, identifiability  # noqa: E402
 
 SMALL = os.environ.get("FACEJAX_NOTEBOOK_SMALL", "") not in ("", "0")
 DURATION, FPS = (0.4, 10.0) if SMALL else (1.0, 15.0)
@@ -79,25 +68,27 @@ def save(fig, name):
 #
 # A smile with raised brows (AU1 + AU2 + AU6 + AU12) eases in from neutral and holds. `synth`'s
 # rollout is the full model's dynamics (activation dynamics and tissue lag included); the fit
-# sees only the projected 2D points (68 iBUG landmarks and 98 skin points) and the camera.
+# sees only the projected 2D points (68 iBUG landmarks and 98 skin points) and the camera:
+# noise-free, what a perfect tracker would report.
 
 # %%
 AUS = {"AU1": 0.6, "AU2": 0.6, "AU6": 0.7, "AU12": 0.8}
-timeline = timeline_from_dict({
+timeline = fj.timeline_from_dict({
     "fps": FPS, "duration": DURATION, "easing": "smooth",
     "keyframe": [{"time": 0.0, "expression": "neutral"},
                  {"time": 0.6 * DURATION, "aus": AUS},
                  {"time": DURATION, "aus": AUS}]}, "notebook")
-built = build({"level": 0})
-clip = simulate_clip(built, timeline, FPS, DURATION)
-folder = OUT / "clip"
-write_clip_folder(folder, built, clip, {"level": 0}, FPS, (384, 384),
-                  np.zeros((len(clip.times), 6)))
-feats = read_features(folder)  # a synth folder: its noise-free projected truth
-nframe = len(feats.uv)
-_, truth_act = read_truth(folder, nframe)
-times = np.arange(nframe) / FPS
-print(f"{nframe} frames, {feats.uv.shape[1]} feature points")
+built = fj.build(0)
+clip = fj.simulate_clip(built.model, timeline, FPS, DURATION)
+camera = fj.FaceRenderer(built.face, 384, 384).camera
+points = fj.default_landmark_vertices(built.face)
+nframe = len(clip.times)
+poses = np.zeros((nframe, 6))
+uv = fj.truth_2d(camera, clip.skin, points, poses)  # (nframe, npoint, 2) px
+confidence = np.ones(uv.shape[:2])
+truth_act = clip.activation
+times = clip.times
+print(f"{nframe} frames, {uv.shape[1]} feature points")
 
 # %% [markdown]
 # ## Recovery accuracy and uncertainty
@@ -113,12 +104,12 @@ print(f"{nframe} frames, {feats.uv.shape[1]} feature points")
 # frontalis, say) then trade activation between them.
 
 # %%
-_, obs = observer_for(feats.face, feats.camera, feats.vertices)
-fit = fit_frames(obs, feats.uv, feats.confidence, feats.head_pose, FitSettings())
-unc = frame_std(obs, fit, feats.uv, feats.confidence)
-ident = identifiability(unc.fisher, unc.sigma)
+obs = fj.make_observer(built.model, fj.reduced_basis(built), camera, points)
+fit = fj.fit_frames(obs, uv, confidence, poses, fj.FitSettings())
+unc = fj.frame_std(obs, fit, uv, confidence)
+ident = fj.identifiability(unc.fisher, unc.sigma)
 nm = truth_act.shape[1]
-keep = unc.feature_std[:, :nm] <= STD_LIMIT  # (frame, muscle): where the features identify it
+keep = unc.feature_std[:, :nm] <= fj.STD_LIMIT  # (frame, muscle): where the features identify it
 
 
 def activation_rmse(u):
@@ -141,7 +132,7 @@ for ax, i in zip(axes.ravel(), shown, strict=True):
     ax.fill_between(times, np.maximum(fit.u[:, i] - 2 * unc.std[:, i], 0.0),
                     np.minimum(fit.u[:, i] + 2 * unc.std[:, i], 1.0), color="C0", alpha=0.25,
                     label="±2σ")
-    ax.set_title(FIT_CONTROLS[i], fontsize=10)
+    ax.set_title(fj.FIT_CONTROLS[i], fontsize=10)
     ax.set_ylim(-0.1, 1.1)
     ax.grid(alpha=0.3)
 for ax in axes[-1]:
@@ -162,14 +153,14 @@ save(fig, "recovery.png")
 # `identifiability.json`; the bars are each control's median σ over the frames).
 
 # %%
-sd = np.array([ident["std"][n] for n in FIT_CONTROLS])
+sd = np.array([ident["std"][n] for n in fj.FIT_CONTROLS])
 fig, ax = plt.subplots(figsize=(12, 4))
-colors = ["0.6" if n in ident["unidentifiable"] else "C0" for n in FIT_CONTROLS]
+colors = ["0.6" if n in ident["unidentifiable"] else "C0" for n in fj.FIT_CONTROLS]
 ax.bar(np.arange(len(sd)), sd, color=colors)
-ax.axhline(STD_LIMIT, color="C3", lw=1, ls="--", label=f"identifiable below σ = {STD_LIMIT}")
+ax.axhline(fj.STD_LIMIT, color="C3", lw=1, ls="--", label=f"identifiable below σ = {fj.STD_LIMIT}")
 ax.set_yscale("log")
 ax.set_xticks(np.arange(len(sd)))
-ax.set_xticklabels(FIT_CONTROLS, rotation=75, ha="right", fontsize=7)
+ax.set_xticklabels(fj.FIT_CONTROLS, rotation=75, ha="right", fontsize=7)
 ax.set_ylabel(f"median σ ({ident['feature_noise_px']:.2f} px noise)")
 ax.set_title("Per-control standard deviation (grey: not identifiable from these features)")
 ax.legend()
@@ -188,8 +179,8 @@ for a, b, rho in ident["confused_pairs"][:8]:
 rng = np.random.default_rng(0)
 noise_rmse, noise_res = [], []
 for s in NOISE_PX:
-    uv = feats.uv + rng.normal(0.0, s, feats.uv.shape)
-    f = fit_frames(obs, uv, feats.confidence, feats.head_pose, FitSettings()) if s > 0 else fit
+    noisy = uv + rng.normal(0.0, s, uv.shape)
+    f = fj.fit_frames(obs, noisy, confidence, poses, fj.FitSettings()) if s > 0 else fit
     noise_rmse.append(activation_rmse(f.u))
     noise_res.append(float(np.mean(f.residual_px)))
     print(f"noise {s:.1f} px: RMSE {noise_rmse[-1]:.4f}, residual {noise_res[-1]:.2f} px, "
@@ -215,23 +206,19 @@ save(fig, "noise.png")
 # its prediction on every frame.
 
 # %%
-from facejax.transducer.data import GeneratorConfig, generate_dataset  # noqa: E402
-from facejax.transducer.model import predict  # noqa: E402
-from facejax.transducer.train import TrainSettings, train_transducer  # noqa: E402
-
-gen = GeneratorConfig(samples=128 if SMALL else 8000, seed=0)
-train = TrainSettings(hidden=(128, 128), epochs=40 if SMALL else 200, seed=0)
+gen = fj.GeneratorConfig(samples=128 if SMALL else 8000, seed=0)
+train = fj.TrainSettings(hidden=(128, 128), epochs=40 if SMALL else 200, seed=0)
 t = time.perf_counter()
-dataset = generate_dataset(obs, gen)
-network, history = train_transducer(obs, dataset, train)
+dataset = fj.generate_dataset(obs, gen)
+network, history = fj.train_transducer(obs, dataset, train)
 print(f"transducer: {gen.samples} samples, trained in {time.perf_counter() - t:.0f} s "
       f"(validation loss {history.initial_val_loss:.3f} → {history.best_val_loss:.3f})")
 
-predict(network, obs, feats.uv, feats.head_pose, feats.confidence)  # compiled, not timed
+fj.predict(network, obs, uv, poses, confidence)  # compiled, not timed
 t = time.perf_counter()
-u_net = predict(network, obs, feats.uv, feats.head_pose, feats.confidence)
+u_net = fj.predict(network, obs, uv, poses, confidence)
 net_s = (time.perf_counter() - t) / nframe
-hybrid = fit_frames(obs, feats.uv, feats.confidence, feats.head_pose, FitSettings(), u0=u_net)
+hybrid = fj.fit_frames(obs, uv, confidence, poses, fj.FitSettings(), u0=u_net)
 rows = [("transducer", activation_rmse(u_net), net_s),
         ("gradient", activation_rmse(fit.u), fit.seconds_per_frame),
         ("hybrid", activation_rmse(hybrid.u), net_s + hybrid.seconds_per_frame)]

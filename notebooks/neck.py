@@ -30,14 +30,12 @@ from pathlib import Path
 
 import matplotlib
 
+import facejax as fj  # before jax: it sets the XLA flags facejax needs
+
 try:
     get_ipython  # noqa: B018, F821 (defined in Jupyter)
 except NameError:
     matplotlib.use("Agg")  # a script run: figures go to files only
-
-from facejax.xla_flags import set_xla_cpu_flags
-
-set_xla_cpu_flags()  # before jax is imported
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
@@ -47,10 +45,6 @@ jax.config.update("jax_enable_x64", True)  # user code may; the library never do
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-
-from facejax.neck import control as C  # noqa: E402
-from facejax.neck import dynamics as D  # noqa: E402
-from facejax.neck import mjcf  # noqa: E402
 
 SMALL = os.environ.get("FACEJAX_NOTEBOOK_SMALL", "") not in ("", "0")
 DROP_S = 0.25 if SMALL else 1.0
@@ -68,7 +62,7 @@ def save(fig, name):
 # ## The model
 
 # %%
-neck = D.make_neck(dtype=jnp.float64)
+neck = fj.make_neck(dtype=jnp.float64)
 print(f"bodies: {', '.join(neck.body_names)}; {neck.ndof} joint DOFs; {neck.nmuscle} muscles; "
       f"dt = {float(neck.dt) * 1e3:g} ms; total mass {float(np.sum(neck.body_mass)):.2f} kg")
 
@@ -82,12 +76,12 @@ print(f"bodies: {', '.join(neck.body_names)}; {neck.ndof} joint DOFs; {neck.nmus
 # round-off.
 
 # %%
-free = eqx.tree_at(lambda m: m.joint_limit_k, D.make_neck(curves="mujoco", dtype=jnp.float64),
+free = eqx.tree_at(lambda m: m.joint_limit_k, fj.make_neck(curves="mujoco", dtype=jnp.float64),
                    jnp.asarray(0.0))
 steps = int(round(DROP_S / float(free.dt)))
 ctrl = np.zeros((steps, free.nmuscle))
-_, tr = D.simulate(free, D.rest_state(free), jnp.asarray(ctrl))
-skull_of = jax.jit(jax.vmap(lambda q: D.body_poses(free, q)[0][-1]))
+_, tr = fj.simulate_neck(free, fj.neck_rest_state(free), jnp.asarray(ctrl))
+skull_of = jax.jit(jax.vmap(lambda q: fj.neck_body_poses(free, q)[0][-1]))
 skull_fj = np.asarray(skull_of(tr.q))
 t = np.arange(1, steps + 1) * float(free.dt)
 
@@ -96,7 +90,7 @@ try:
 except ImportError:  # mujoco is in the test extra
     mujoco = None
 if mujoco is not None:
-    mj = mujoco.MjModel.from_xml_string(mjcf.to_mjcf(free, export_limits=False))
+    mj = mujoco.MjModel.from_xml_string(fj.to_mjcf(free, export_limits=False))
     d = mujoco.MjData(mj)
     q_mj = []
     for u in ctrl:
@@ -139,12 +133,12 @@ save(fig, "passive_drop.png")
 # skull, with the stretch reflex on).
 
 # %%
-target = C.euler_to_matrix(math.radians(8.0), 0.0, math.radians(10.0))
+target = fj.euler_to_matrix(math.radians(8.0), 0.0, math.radians(10.0))
 impulse_steps = 300 if SMALL else 600
 responses, acts = {}, {}
 for tone in TONES:
-    sol = C.tension_control(neck, target, tone)
-    peak, ang = C.impulse_response_jit(neck, sol, steps=impulse_steps)
+    sol = fj.tension_control(neck, target, tone)
+    peak, ang = fj.impulse_response(neck, sol, steps=impulse_steps)
     responses[tone] = (float(peak), np.degrees(np.asarray(ang)))
     acts[tone] = np.asarray(sol.act)
     print(f"tone {tone:.1f}: pose error {math.degrees(float(sol.pose_error)):.1e} deg, mean "

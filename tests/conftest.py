@@ -1,6 +1,11 @@
-"""Test configuration: float64 and strict promotion, as the library never sets them itself."""
+"""Test configuration: float64 (the library never enables x64 itself), the XLA:CPU flags, a
+compilation cache and a facejax cache of the test run's own, and the order of the test files."""
 
+import atexit
 import os
+import shutil
+import tempfile
+from pathlib import Path
 
 from facejax.xla_flags import set_xla_cpu_flags
 
@@ -22,10 +27,6 @@ def _shared_compilation_cache() -> str:
     level-0 face's equilibrium and fit, ~30 s each), so each is compiled once. The controller
     makes the folder before it starts the workers, which inherit the variable."""
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
-        import atexit
-        import shutil
-        import tempfile
-
         path = tempfile.mkdtemp(prefix="facejax-test-xla-")
         atexit.register(shutil.rmtree, path, ignore_errors=True)
         os.environ["JAX_COMPILATION_CACHE_DIR"] = path
@@ -34,21 +35,60 @@ def _shared_compilation_cache() -> str:
 
 jax.config.update("jax_compilation_cache_dir", _shared_compilation_cache())
 
-# The test files by their time on 2 cores, longest first (measured 2026-12-21: test_tissue.py
-# ~290 s down to test_cli_face.py ~35 s; the rest take seconds). pytest-xdist hands each worker
-# whole files in collection order (``--no-loadscope-reorder`` in pyproject.toml; its default
-# order is by test count, which starts some long files late), so longest-first keeps both
-# workers busy to the end (a clean clone: 15:58 against 16:33 in the same hour).
-LONGEST_FIRST = ("test_tissue.py", "test_fit.py", "test_muscles.py", "test_synth.py",
-                 "test_reduced_dynamics.py", "test_stiffness.py", "test_neck_inverse.py",
-                 "test_transducer.py", "test_fit_accuracy.py", "test_neck.py",
-                 "test_notebooks.py", "test_track.py", "test_parallel.py", "test_run.py",
-                 "test_cli_face.py")
+
+def _own_facejax_cache() -> str:
+    """The tests' reduced bases and other cached artifacts go to a folder of the run's own,
+    never the user's ``~/.cache/facejax``: ``$FACEJAX_TEST_CACHE`` when set (to keep them
+    between local runs), else a temporary folder the xdist workers and the CLI and notebook
+    subprocesses share (the controller makes it before it starts them, and they inherit it)."""
+    path = os.environ.get("FACEJAX_TEST_CACHE") or os.environ.get("_FACEJAX_RUN_CACHE")
+    if not path:
+        path = tempfile.mkdtemp(prefix="facejax-test-cache-")
+        atexit.register(shutil.rmtree, path, ignore_errors=True)
+        os.environ["_FACEJAX_RUN_CACHE"] = path
+    os.environ["FACEJAX_CACHE"] = path
+    return path
+
+
+_own_facejax_cache()
+
+# Files marked ``pytestmark = pytest.mark.heavy(minutes)`` (their rough time on 2 cores) run
+# first, longest first, by the durations the last run recorded in pytest's cache where there
+# are some, else by the mark: xdist (``--dist loadfile --no-loadscope-reorder`` in
+# pyproject.toml) hands each worker whole files in this order, so the long ones do not start
+# late and leave one worker alone at the end.
+DURATIONS_KEY = "facejax/file_durations"
+_DURATIONS: dict[str, float] = {}
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "heavy(minutes): a test file that takes minutes")
 
 
 def pytest_collection_modifyitems(config, items):
-    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files stay whole
+    cache = getattr(config, "cache", None)  # None with -p no:cacheprovider
+    recorded = cache.get(DURATIONS_KEY, {}) if cache is not None else {}
+
+    def rank(item):
+        mark = item.get_closest_marker("heavy")
+        if mark is None:
+            return (1, 0.0)
+        return (0, -recorded.get(item.path.name, 60.0 * (mark.args[0] if mark.args else 1)))
+
+    items.sort(key=rank)  # stable: files stay whole
+
+
+def pytest_runtest_logreport(report):
+    if report.when == "call":
+        name = Path(report.fspath).name
+        _DURATIONS[name] = _DURATIONS.get(name, 0.0) + report.duration
+
+
+def pytest_sessionfinish(session):
+    # The controller sees every worker's reports; a full run's figures replace older ones.
+    cache = getattr(session.config, "cache", None)
+    if _DURATIONS and cache is not None and not hasattr(session.config, "workerinput"):
+        cache.set(DURATIONS_KEY, {**cache.get(DURATIONS_KEY, {}), **_DURATIONS})
 
 
 # check_grads modes through the implicit solves: reverse mode linearises through their custom

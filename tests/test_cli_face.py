@@ -15,6 +15,8 @@ import pytest
 
 from facejax.app.cli import main
 
+pytestmark = pytest.mark.heavy(1)
+
 INFO_KEYS = ("surface_vertices", "nodes", "free_nodes", "springs", "elements", "layers",
              "layer_names", "total_mass_kg", "stable_dt_s", "landmarks", "level", "triangles",
              "thinned_vertices", "spring_fit_error", "stiffness_error", "tissue_thickness_mm",

@@ -17,6 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import facejax.config as C
+import facejax.config.fields as F
 from facejax.app.cli import main
 from facejax.errors import FacejaxError
 
@@ -35,36 +36,38 @@ def write(tmp_path, name: str, text: str) -> Path:
 
 
 def test_defaults_match_the_code():
-    from facejax.app.commands import face as face_cmd
-    from facejax.app.transducer_compare import CONDITIONS, CompareSettings
-    from facejax.face.integrate import INTEGRATORS, EquilibriumSolver, ImplicitEuler
-    from facejax.face.simulation import make_integrator
-    from facejax.fit.frame import FitSettings
+    """The schema's defaults are the library's: each object read from a default section equals
+    the object's own defaults."""
+    from facejax.face.build import MuscleParams
+    from facejax.face.integrate import EquilibriumSolver, ImplicitEuler
+    from facejax.face.simulation import integrator_from_config, make_integrator
+    from facejax.fit.frame import SOLVERS, FitSettings
     from facejax.mesh import DEFAULT_LEVEL
     from facejax.render import camera as cam
     from facejax.tissue.lattice import TissueParams
-    from facejax.vision.track import DEFAULT_SKIN_POINTS, TrackerSettings
+    from facejax.transducer.compare import CompareSettings
+    from facejax.vision.points import DEFAULT_SKIN_POINTS
+    from facejax.vision.track import TrackerSettings
 
     cfg = C.Config()
-    assert cfg.tissue.params() == TissueParams()
-    assert C.DEFAULT_LEVEL == DEFAULT_LEVEL == cfg.face.level
-    assert (C.MIN_LEVEL, C.MAX_LEVEL) == (face_cmd.MIN_LEVEL, face_cmd.MAX_LEVEL)
+    assert TissueParams.from_config(cfg.tissue) == TissueParams()
+    assert MuscleParams.from_config(cfg.muscles) == MuscleParams()
+    assert DEFAULT_LEVEL == cfg.face.level
     assert cfg.face.spec() == {"level": DEFAULT_LEVEL}
-    kinds = typing.get_args(typing.get_type_hints(C.IntegratorConfig)["kind"])
-    assert set(kinds) == set(INTEGRATORS)
-    integ = cfg.integrator.integrator(None, cfg.video.fps)  # implicit: no model needed
+    assert tuple(SOLVERS) == C.FIT_SOLVERS
+    integ = integrator_from_config(cfg.integrator, None, cfg.video.fps)  # implicit: no model
     assert integ == make_integrator(None, "implicit", cfg.video.fps)
     assert type(integ[0]) is ImplicitEuler and integ[1] == 1
-    split = dataclasses.replace(cfg.integrator, substeps=4).integrator(None, 30.0)
+    split = integrator_from_config(dataclasses.replace(cfg.integrator, substeps=4), None, 30.0)
     assert split[0].dt == pytest.approx(1 / 120) and split[1] == 4
-    assert cfg.integrator.equilibrium_solver() == EquilibriumSolver()
-    assert cfg.tracking.tracker_settings() == TrackerSettings()
+    assert EquilibriumSolver.from_config(cfg.integrator) == EquilibriumSolver()
+    assert TrackerSettings.from_config(cfg.tracking) == TrackerSettings()
     assert cfg.tracking.extra_points == DEFAULT_SKIN_POINTS
-    assert C.COMPARE_CONDITIONS == CONDITIONS and cfg.compare.settings() == CompareSettings()
+    assert CompareSettings.from_config(cfg.compare) == CompareSettings()
     assert FitSettings.from_config(cfg.fit) == FitSettings()
-    assert all(hasattr(cfg.fit, f.name) for f in dataclasses.fields(FitSettings))
     # The camera section's defaults are frontal_camera's.
-    a, b = cfg.camera.camera(), cam.frontal_camera(cfg.camera.width, cfg.camera.height)
+    a, b = cam.camera_from_config(cfg.camera), cam.frontal_camera(cfg.camera.width,
+                                                                  cfg.camera.height)
     for k in ("fx", "fy", "cx", "cy", "R", "t"):
         assert float(abs(getattr(a, k) - getattr(b, k)).max()) == 0.0, k
     # Demo options: --fps, --duration, --size.
@@ -91,7 +94,7 @@ def test_facejax_neck_reads_the_shared_schema():
 def test_optional_keys_default_to_none_and_every_key_is_documented():
     for cls in C.SECTIONS.values():
         assert cls.doc(), cls
-        for f, tp in C._fields(cls):
+        for f, tp in F._fields(cls):
             assert f.metadata["doc"], f"{cls.SECTION}.{f.name}"
             if type(None) in typing.get_args(tp):
                 assert f.default is None, f"{cls.SECTION}.{f.name}: an unset key must default " \
@@ -102,7 +105,8 @@ def test_module_docstring_is_the_reference():
     ref = C.dump_toml(C.Config(), comments=True)
     doc = textwrap.dedent(C.__doc__.split("default)::\n", 1)[1])
     assert doc.strip() == ref.strip(), (
-        "regenerate the reference in facejax/config.py's docstring from `facejax config show`")
+        "regenerate the reference in facejax/config/__init__.py's docstring from "
+        "`facejax config show`")
 
 
 def test_no_jax_import():
@@ -210,9 +214,9 @@ def test_suggestions():
 
 # ----------------------------------------------------------------------------- hypothesis
 
-_FIELD_NAMES = sorted({f.name for cls in C.SECTIONS.values() for f, _ in C._fields(cls)})
-_CHOICES = sorted({a for cls in C.SECTIONS.values() for _, tp in C._fields(cls)
-                   for t in [C._unwrap_optional(tp)[0]]
+_FIELD_NAMES = sorted({f.name for cls in C.SECTIONS.values() for f, _ in F._fields(cls)})
+_CHOICES = sorted({a for cls in C.SECTIONS.values() for _, tp in F._fields(cls)
+                   for t in [F._unwrap_optional(tp)[0]]
                    if typing.get_origin(t) is typing.Literal for a in typing.get_args(t)})
 _scalars = st.one_of(
     st.none(), st.booleans(),
@@ -255,7 +259,7 @@ def test_malformed_dicts_only_raise_facejax_errors(data):
 
 @settings(max_examples=200, deadline=None)
 @given(st.dictionaries(st.one_of(st.sampled_from(
-    [f"{s}.{f.name}" for s, cls in C.SECTIONS.items() for f, _ in C._fields(cls)]),
+    [f"{s}.{f.name}" for s, cls in C.SECTIONS.items() for f, _ in F._fields(cls)]),
     st.text(max_size=12)), _junk, max_size=4))
 def test_malformed_overrides_only_raise_facejax_errors(overrides):
     try:
@@ -277,7 +281,7 @@ def test_malformed_files_only_raise_facejax_errors(tmp_path_factory, text, suffi
 
 def _valid(tp, check):
     """A strategy of valid values of config type ``tp`` (within ``check``)."""
-    tp, optional = C._unwrap_optional(tp)
+    tp, optional = F._unwrap_optional(tp)
     origin = typing.get_origin(tp)
     if origin is typing.Literal:
         s = st.sampled_from(typing.get_args(tp))
@@ -307,7 +311,7 @@ def _valid(tp, check):
     return st.one_of(st.none(), s) if optional else s
 
 
-_fields_flat = [(s, f, tp) for s, cls in C.SECTIONS.items() for f, tp in C._fields(cls)]
+_fields_flat = [(s, f, tp) for s, cls in C.SECTIONS.items() for f, tp in F._fields(cls)]
 
 
 @st.composite
@@ -504,6 +508,6 @@ def test_cli_validates_shipped_configs(capsys):
 
 
 def test_interval_text():
-    assert str(C.POSITIVE) == "> 0" and str(C.UNIT) == "in [0, 1]"
-    assert str(C.FRACTION) == "in (0, 1)" and 0.5 in C.FRACTION and 1.0 not in C.FRACTION
+    assert str(F.POSITIVE) == "> 0" and str(F.UNIT) == "in [0, 1]"
+    assert str(F.FRACTION) == "in (0, 1)" and 0.5 in F.FRACTION and 1.0 not in F.FRACTION
     assert not math.isnan(C.Config().tissue.density)

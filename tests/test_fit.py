@@ -13,6 +13,8 @@ from facejax.face import reduced as R
 from facejax.face.integrate import EquilibriumSolver, equilibrium
 from facejax.face.model import Controls, build_face_model
 
+pytestmark = pytest.mark.heavy(4)
+
 
 @pytest.fixture(scope="module")
 def patch_model():
@@ -262,8 +264,8 @@ def test_retarget_plays_recovered_controls_on_an_imported_face(tmp_path):
 
     import cv2
 
-    from facejax.app.commands.face import build
     from facejax.app.commands.fit import write_retarget
+    from facejax.face.build import build
     from facejax.face.controls import CONTROL_NAMES
     from facejax.mesh import generic_face
     from facejax.mesh.io import save_face
@@ -287,8 +289,8 @@ def test_retarget_plays_recovered_controls_on_an_imported_face(tmp_path):
 
 
 def test_au_intensities_recover_an_action_unit():
-    from facejax.app.commands.fit import au_intensities
     from facejax.face.expressions import au_controls
+    from facejax.fit.clip import au_intensities
     from facejax.fit.observe import FIT_INDEX
 
     u = au_controls({"AU12": 0.6, "AU1": 0.3})[FIT_INDEX]
@@ -448,7 +450,7 @@ def test_inverse_demo_synthesizes_tracks_and_fits_a_clip(tmp_path):
     """The demo's main job end to end: synth -> track -> fit, with the outputs of `facejax fit`
     and errors against the hidden truth (minutes: it builds the level-0 reduced basis)."""
     from facejax.app.commands.fit import inverse_demo
-    from facejax.app.outputs import NullProgress
+    from facejax.app.progress import NullProgress
 
     s = inverse_demo(tmp_path, NullProgress(), size=256, max_steps=15)
     fit = tmp_path / "fit"

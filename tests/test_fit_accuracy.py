@@ -9,7 +9,9 @@ identify (where the fit's own standard deviation is at most 0.2).
 import numpy as np
 import pytest
 
-from facejax.app.outputs import NullProgress
+from facejax.app.progress import NullProgress
+
+pytestmark = pytest.mark.heavy(2)
 
 AUS = ("AU1", "AU2", "AU4", "AU6", "AU9", "AU10", "AU12", "AU14", "AU15", "AU17", "AU20", "AU26")
 
@@ -27,24 +29,26 @@ def _timeline(seed: int, onset: float = 0.3, fps: float = 10.0, duration: float 
 
 
 def _clip(folder, seed, size=384, **kw):
-    from facejax.app.commands.face import build
-    from facejax.app.commands.synth import simulate_clip, write_clip_folder
+    from facejax.app.commands.synth import write_clip_folder
+    from facejax.face.build import build
+    from facejax.synth import simulate_clip
 
     tl = _timeline(seed, **kw)
     b = build({"level": 0})
-    clip = simulate_clip(b, tl, tl.fps, tl.duration)
+    clip = simulate_clip(b.model, tl, tl.fps, tl.duration)
     write_clip_folder(folder, b, clip, {"level": 0}, tl.fps, (size, size),
                       np.zeros((len(clip.times), 6)))
     return folder
 
 
 def _fit(features, settings=None):
-    from facejax.app.commands.fit import observer_for
+    from facejax.face.build import build, reduced_basis
     from facejax.fit.frame import FitSettings, fit_frames
-    from facejax.fit.observe import with_window
+    from facejax.fit.observe import make_observer, with_window
     from facejax.fit.uncertainty import frame_std, identifiability
 
-    b, obs = observer_for(features.face, features.camera, features.vertices)
+    b = build(features.face)
+    obs = make_observer(b.model, reduced_basis(b), features.camera, features.vertices)
     if features.window_sigma_px:  # tracked points: the tracker's window averages
         obs = with_window(obs, b.face.faces, features.head_pose[0], features.window_sigma_px)
     settings = settings or FitSettings()
@@ -57,8 +61,8 @@ def _activation_rmse(u, truth, std):
     """RMSE of the muscle activations over the frames and muscles that the fit's standard
     deviations ``std`` (nframe, NFIT) call identifiable (σ <= STD_LIMIT), as `facejax fit`
     reports it (``rmse_activation_identifiable``)."""
-    from facejax.app.commands.fit import fit_errors
     from facejax.face.controls import CONTROL_NAMES
+    from facejax.fit.clip import fit_errors
     from facejax.fit.observe import FIT_INDEX
 
     u_full = np.zeros((len(u), len(CONTROL_NAMES)))
@@ -159,11 +163,11 @@ def test_noise_free_landmarks_recover_activations(tmp_path, seed):
 def test_tracked_video_features_recover_activations(tmp_path, seed):
     """Features tracked from the rendered video: activation RMSE <= 0.06 (the points are
     fitted as what the tracker measures, the window-weighted average of the skin's motion)."""
-    from facejax.app.commands.fit import _track_video
+    from facejax.app.commands.fit import track_video
     from facejax.fit.io import read_truth
 
     folder = _clip(tmp_path / "clip", seed=seed)
-    feats = _track_video(folder / "video.mp4", tmp_path / "tracking", NullProgress())
+    feats = track_video(folder / "video.mp4", tmp_path / "tracking", NullProgress())
     _, fit, ident, std = _fit(feats)
     rmse = _activation_rmse(fit.u, read_truth(folder, len(fit.u)), std)
     assert rmse <= 0.06, (rmse, ident["unidentifiable"])

@@ -21,6 +21,8 @@ from facejax.muscles import hill
 from facejax.muscles.anatomy import MUSCLE_NAMES, place_muscles
 from facejax.muscles.facial import force_length_integral, insertion_weights
 
+pytestmark = pytest.mark.heavy(3)
+
 SOLVER = EquilibriumSolver(newton_steps=30, tol=1e-8, cg_rtol=1e-5, cg_max_steps=400)
 
 

@@ -12,6 +12,8 @@ from facejax.neck import dynamics as D
 from facejax.neck.muscles import GROUP_COUNTS, LAYERS, build_muscles
 from facejax.neck.skeleton import BODY_NAMES, build_skeleton
 
+pytestmark = pytest.mark.heavy(2)
+
 jax.config.update("jax_enable_x64", True)  # harmless if conftest already did it
 
 ENERGY_DRIFT = 0.01      # max |E − E0| relative to the kinetic-energy scale of the swing

@@ -15,6 +15,8 @@ from facejax.neck import control as C
 from facejax.neck import dynamics as D
 from facejax.neck import inverse as I
 
+pytestmark = pytest.mark.heavy(2)
+
 jax.config.update("jax_enable_x64", True)  # harmless if conftest already did it
 
 POSE_RMSE_DEG = 0.5   # issue requirement for the recovered activations

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.heavy(2)
+
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = {
     "face_tour.py": ("mesh_landmarks.png", "tissue.png", "muscles.png", "expressions.png"),

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.heavy(1)
+
 ROOT = Path(__file__).resolve().parents[1]
 TOL = 1e-6  # sharded vs unsharded, float64 (the items are independent: in practice exact)
 

@@ -13,6 +13,8 @@ from facejax.face.integrate import ImplicitEuler, constant_controls, simulate
 from facejax.face.model import Controls, FaceState, build_face_model
 from facejax.face.reduced_dynamics import reduced_integrator
 
+pytestmark = pytest.mark.heavy(3)
+
 FRAME = 1 / 30
 
 

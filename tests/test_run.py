@@ -10,7 +10,10 @@ import pytest
 from facejax import config as C
 from facejax.app import experiments as X
 from facejax.app.cli import main
+from facejax.app.outputs import MARKER
 from facejax.errors import FacejaxError
+
+pytestmark = pytest.mark.heavy(1)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,7 +50,7 @@ def test_single_run_writes_the_results_folder(tmp_path, fake_kind, capsys):
                                     '\n[video]\nfps = 15\n')
     out = tmp_path / "out"
     assert main(["run", str(cfg), "--out", str(out), "--set", "face.level=0"]) == 0
-    names = sorted(p.name for p in out.iterdir())
+    names = sorted(p.name for p in out.iterdir() if p.name != MARKER)
     assert names == ["config.json", "config.toml", "environment.json", "metrics.json",
                      "out.txt", "timings.json"]
     resolved = C.load_config(out / "config.toml")
@@ -122,9 +125,9 @@ def test_bad_set_and_missing_file(tmp_path, capsys):
 def test_kinds_registry_and_error_messages():
     for name in ("simulate", "synth", "track", "fit", "neck_simulate", "neck_fit"):
         assert callable(X.KINDS[name]), name
-    # every command of the schema is a registered kind (train and compare register on use)
+    # every command of the schema is a kind
     assert callable(X.kind_of(C.config_from_dict({"experiment": {"command": "compare"}})))
-    assert set(X.KINDS) | set(X.PLANNED) == set(C.COMMANDS)
+    assert tuple(X.KINDS) == C.COMMANDS
 
 
 def test_sweep_schema_round_trip():
@@ -170,7 +173,7 @@ def test_sweep_grid_summary_and_resume_after_a_kill(tmp_path, fake_kind, capsys)
     assert calls[2:] == [(20.0, 0), (20.0, 1)]  # finished points were skipped
     assert "4 points (2 finished before)" in capsys.readouterr().err
     assert not work.exists()
-    names = sorted(p.name for p in out.iterdir())
+    names = sorted(p.name for p in out.iterdir() if p.name != MARKER)
     assert names == ["000_fps-10_level-0", "001_fps-10_level-1", "002_fps-20_level-0",
                      "003_fps-20_level-1", "config.json", "config.toml", "environment.json",
                      "points.json", "summary.csv"]
@@ -287,7 +290,7 @@ def test_face_kinds_end_to_end(tmp_path):
     assert m["frames"] == 4 and m["error_px"]["mean"] < 2.0, m
     assert "config_keys_not_read" not in m
     used = json.loads((tmp_path / "trk" / "features.json").read_text())["tracker"]
-    assert (used["reinit"], used["lost_confidence"], used["lk_iterations"]) == (False, 0.3, 20)
+    assert (used["reinit"], used["min_confidence"], used["max_iterations"]) == (False, 0.3, 20)
 
 
 KILL_SCRIPT = """
@@ -302,7 +305,7 @@ def kind(cfg, out, progress):
         time.sleep(600)  # killed here, half-way through this point
     return {"fps": cfg.video.fps}
 
-X.register_kind("simulate", kind)
+X.KINDS["simulate"] = kind
 X.run(load_config(sys.argv[1]), Path(sys.argv[2]))
 """
 
@@ -335,7 +338,7 @@ def test_sweep_resumes_after_sigkill(tmp_path):
     r = subprocess.run([sys.executable, str(script), str(cfg), str(out), "-1"], timeout=120)
     assert r.returncode == 0
     assert not work.exists()
-    assert [p.name for p in sorted(out.iterdir()) if p.name.startswith(".")] == []
+    assert [p.name for p in sorted(out.iterdir()) if p.name.startswith(".")] == [MARKER]
     rows = list(csv.DictReader(open(out / "summary.csv")))
     assert [r["fps"] for r in rows] == ["10.0", "20.0", "30.0"]
     assert json.loads((out / "points.json").read_text())["skipped_finished"] == 2

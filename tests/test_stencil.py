@@ -53,7 +53,7 @@ def test_windows_do_not_reach_across_the_mouth_slit(face_pixels):
     lips join, and so does the tracker's template there."""
     from matplotlib.path import Path
 
-    from facejax.vision.track import default_landmark_vertices
+    from facejax.vision.points import default_landmark_vertices
 
     face, _ = face_pixels
     V = face.vertices

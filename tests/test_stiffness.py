@@ -15,6 +15,8 @@ from facejax.mesh.generic import generic_face
 from facejax.render.scene import framing_camera
 from facejax.tissue import forces as tf
 
+pytestmark = pytest.mark.heavy(3)
+
 
 @pytest.fixture(scope="module")
 def face():

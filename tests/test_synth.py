@@ -23,9 +23,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from facejax import synth as SY
 from facejax.app.commands import synth as S
+from facejax.app.outputs import MARKER
 from facejax.errors import FacejaxError
 from facejax.face.controls import CONTROL_NAMES
+
+pytestmark = pytest.mark.heavy(3)
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMELINE = ROOT / "configs" / "timelines" / "smile_to_surprise.toml"
@@ -66,14 +70,19 @@ def synth(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("synth")
     kept = {}
-    real = S.simulate_clip
+    real_build, real_clip = S.build, S.simulate_clip
 
-    def spy(built, *a, **kw):
-        kept["built"], kept["clip"] = built, real(built, *a, **kw)
+    def spy_build(*a, **kw):
+        kept["built"] = real_build(*a, **kw)
+        return kept["built"]
+
+    def spy_clip(*a, **kw):
+        kept["clip"] = real_clip(*a, **kw)
         return kept["clip"]
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(S, "simulate_clip", spy)
+        mp.setattr(S, "build", spy_build)
+        mp.setattr(S, "simulate_clip", spy_clip)
         rc = main(["synth", str(TIMELINE), "--out", str(root / "base"), "--level", str(LEVEL),
                    "--size", str(SIZE), str(SIZE), "--lossless"])
     assert rc == 0
@@ -84,7 +93,7 @@ def synth(tmp_path_factory):
                         np.zeros((n, 6)), noise=NOISE, seed=3, lossless=True)
     folders["noisy"] = root / "noisy"
     S.write_clip_folder(root / "turn", b, clip, {"level": LEVEL}, FPS, (SIZE, SIZE),
-                        S.head_motion("turn", TURN_DEG, clip.times, duration=2.0), lossless=True)
+                        SY.head_motion("turn", TURN_DEG, clip.times, duration=2.0), lossless=True)
     folders["turn"] = root / "turn"
     return Synth(root, b, clip, folders)
 
@@ -107,14 +116,14 @@ def _truth(folder):
 
 
 def test_folder_is_complete(synth):
-    from facejax.vision import track as T
+    from facejax.vision import points as P
     from facejax.vision import tracks_io as io
     from facejax.vision.video import read_video
 
     base, clip, face = synth.folders["base"], synth.clip, synth.built.face
     n = len(clip.times)
     assert n == 61 and clip.times[-1] == pytest.approx(2.0)
-    assert sorted(p.name for p in base.iterdir()) == NAMES
+    assert sorted(p.name for p in base.iterdir() if p.name != MARKER) == NAMES
     assert sorted(p.name for p in (base / "truth").iterdir()) == TRUTH
     cfg = json.loads((base / "config.json").read_text())
     assert cfg["command"] == "synth" and cfg["face"] == {"level": LEVEL}
@@ -123,7 +132,7 @@ def test_folder_is_complete(synth):
     assert summary["frames"] == n and summary["head_motion"]["max_rotation_deg"] == 0.0
     assert summary["displacement_mm"]["max"] > 5.0  # the face moves: smile, then surprise
     meta = io.read_clip_json(base / "clip.json")
-    lv = T.default_landmark_vertices(face)
+    lv = P.default_landmark_vertices(face)
     np.testing.assert_array_equal(meta.landmark_vertices, lv)
     assert (meta.width, meta.height, meta.fps, meta.frames) == (SIZE, SIZE, FPS, n)
     assert meta.face == {"level": LEVEL}
@@ -157,7 +166,7 @@ def test_folder_is_complete(synth):
     assert mp4.shape == mkv.shape == (n, SIZE, SIZE, 3) and fps == pytest.approx(FPS)
     from facejax.render.scene import FaceRenderer
 
-    f0 = S.render_frames(FaceRenderer(face, SIZE, SIZE), clip.controls[:1], clip.skin[:1],
+    f0 = SY.render_frames(FaceRenderer(face, SIZE, SIZE), clip.controls[:1], clip.skin[:1],
                          np.zeros((1, 6)))[0]
     np.testing.assert_array_equal(mkv[0], f0)
     assert np.abs(mp4[0].astype(int) - f0).mean() < 5.0  # lossy (and its YUV round trip)
@@ -202,28 +211,28 @@ def test_contact_sheet_and_noise(synth):
 
 def test_head_motions_are_smooth_and_bounded():
     t = np.arange(61) / 30.0
-    for kind in S.HEAD_MOTIONS:
-        p = S.head_motion(kind, 15.0, t, seed=1, duration=2.0)
+    for kind in SY.HEAD_MOTIONS:
+        p = SY.head_motion(kind, 15.0, t, seed=1, duration=2.0)
         assert p.shape == (61, 6) and np.all(p[0] == 0)
         assert np.degrees(np.abs(p[:, :3]).max()) <= 15.0 + 1e-9
         assert np.abs(np.diff(p[:, :3], axis=0)).max() < np.radians(3.5)  # per frame
-    r1, r2 = (S.head_motion("random", 15.0, t, seed=s) for s in (1, 2))
+    r1, r2 = (SY.head_motion("random", 15.0, t, seed=s) for s in (1, 2))
     assert not np.allclose(r1, r2) and np.abs(r1[:, 3:]).max() <= 0.004
-    np.testing.assert_array_equal(r1, S.head_motion("random", 15.0, t, seed=1))
-    assert np.abs(S.head_motion("nod", 10, t)[:, 0]).max() == pytest.approx(np.radians(10), 1e-3)
+    np.testing.assert_array_equal(r1, SY.head_motion("random", 15.0, t, seed=1))
+    assert np.abs(SY.head_motion("nod", 10, t)[:, 0]).max() == pytest.approx(np.radians(10), 1e-3)
 
 
 def test_lights():
     from facejax.render.raster import Light
 
-    assert S.make_light() == Light()
-    front = S.make_light("frontal", azimuth=0.0, elevation=0.0)
+    assert SY.make_light() == Light()
+    front = SY.make_light("frontal", azimuth=0.0, elevation=0.0)
     np.testing.assert_allclose(front.direction, (0, 0, -1), atol=1e-12)
-    right = S.make_light("right")
+    right = SY.make_light("right")
     assert right.direction[0] > 0.5 and right.direction[1] < 0  # image right, above
-    assert S.make_light("flat").intensity == 0.0
+    assert SY.make_light("flat").intensity == 0.0
     # Azimuth only keeps the default light's elevation.
-    d = np.asarray(S.make_light(azimuth=30.0).direction)
+    d = np.asarray(SY.make_light(azimuth=30.0).direction)
     d0 = np.asarray(Light().direction, float)
     assert d[1] / np.linalg.norm(d) == pytest.approx(d0[1] / np.linalg.norm(d0))
 
@@ -281,9 +290,7 @@ def test_bad_timelines_and_out(tmp_path, capsys):
 def test_failure_while_writing_leaves_no_folder(tmp_path, capsys, monkeypatch, synth):
     """A failure after the rollout (here: in the middle of writing) leaves neither --out nor a
     temporary folder behind; an earlier results folder at --out survives untouched."""
-    import facejax.app.commands.face as F
-
-    monkeypatch.setattr(F, "build", lambda spec: synth.built)
+    monkeypatch.setattr(S, "build", lambda spec: synth.built)
     monkeypatch.setattr(S, "simulate_clip", lambda *a, **kw: synth.clip)
 
     def broken(folder, *a, **kw):
@@ -320,8 +327,11 @@ def _track(synth, name, video="video.mkv", frame0_shape=True, shape_prior=True):
     shape space, as ``facejax track`` does by default); returns the figures."""
     from facejax.face.reduced import load_or_build_basis
     from facejax.vision import headpose as hp
+    from facejax.vision import init as VI
+    from facejax.vision import points as P
     from facejax.vision import track as T
     from facejax.vision import tracks_io as io
+    from facejax.vision.metrics import tracking_error
     from facejax.vision.shape import shape_model
     from facejax.vision.video import read_video
 
@@ -332,19 +342,19 @@ def _track(synth, name, video="video.mkv", frame0_shape=True, shape_prior=True):
     uv, poses, cam = _truth(folder)
     lv = io.read_clip_json(folder / "clip.json").landmark_vertices
     frames, fps = read_video(folder / video)
-    ps = T.init_from_camera(frames[0], face, cam, lv, poses[0])
-    geo = T.face_geometry(face, ps.ids, ps.vertices, cam)
+    ps = VI.init_from_camera(frames[0], face, cam, lv, poses[0])
+    geo = P.face_geometry(face, ps.ids, ps.vertices, cam)
     if shape_prior:
         model = synth.built.model
         shape = shape_model(synth.built.face.faces, model, load_or_build_basis(model), geo.points)
         geo = dataclasses.replace(geo, shape=shape)
     tr = T.track_frames(frames, ps, geo, None, fps)
-    vis = S.visibility(cam, synth.built.face, synth.clip.skin, lv, poses)
+    vis = SY.visibility(cam, synth.built.face, synth.clip.skin, lv, poses)
     good = vis & (tr.confidence >= CONFIDENT)
     ibug = vis & (np.asarray(ps.ids) < 68)[None, :]
-    fig = {"confident": T.tracking_error(tr.uv, uv, good),
-           "visible": T.tracking_error(tr.uv, uv, vis),
-           "landmarks": T.tracking_error(tr.uv, uv, ibug),
+    fig = {"confident": tracking_error(tr.uv, uv, good),
+           "visible": tracking_error(tr.uv, uv, vis),
+           "landmarks": tracking_error(tr.uv, uv, ibug),
            "confident_share": float(good.sum() / vis.sum()),
            "pose_deg": float(np.nanmax(hp.rotation_error_deg(tr.head_pose[:, :3], poses[:, :3]))),
            "track_fps": tr.info["track_fps"]}
@@ -408,7 +418,7 @@ def test_facejax_track_on_the_synth_folder(synth, tmp_path, capsys):
     uv, poses, cam = _truth(folder)
     feats = io.read_tracks(out / "features.csv")
     lv = io.read_clip_json(folder / "clip.json").landmark_vertices
-    vis = S.visibility(cam, synth.built.face, synth.clip.skin, lv, poses)
+    vis = SY.visibility(cam, synth.built.face, synth.clip.skin, lv, poses)
     e = np.linalg.norm(feats.uv - uv, axis=2)
     good = vis & (feats.confidence >= CONFIDENT)
     pose = hp.rotation_error_deg(io.read_head_pose_csv(out / "head_pose.csv")[:, :3],

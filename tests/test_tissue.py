@@ -33,6 +33,8 @@ from facejax.muscles.facial import no_muscles
 from facejax.tissue import forces as tf
 from facejax.tissue.lattice import PRISM_TETS, build_lattice
 
+pytestmark = pytest.mark.heavy(5)
+
 GRAD_RTOL = 1e-4  # finite differences in float64 through iterative solves
 TIGHT = EquilibriumSolver(newton_steps=40, tol=1e-13, cg_rtol=1e-11, cg_max_steps=4000)
 

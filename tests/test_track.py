@@ -17,17 +17,23 @@ import cv2
 import numpy as np
 import pytest
 
+from facejax.app.outputs import MARKER
 from facejax.errors import FacejaxError
-from facejax.face.eyes import eye_meshes
 from facejax.mesh import generic_face
 from facejax.mesh.landmarks import boundary_loops
 from facejax.render.camera import camera_to_json, frontal_camera, posed_camera, project
 from facejax.render.raster import Mesh, Renderer
+from facejax.render.scene import eye_meshes
 from facejax.vision import headpose as hp
+from facejax.vision import imported as IM
+from facejax.vision import init as VI
+from facejax.vision import points as P
 from facejax.vision import track as T
 from facejax.vision import tracks_io as io
 from facejax.vision.detect import detect_face, detect_faces, require_face
 from facejax.vision.video import read_video, write_video
+
+pytestmark = pytest.mark.heavy(2)
 
 SIZE = 512
 LEVEL = 1
@@ -67,7 +73,7 @@ class Clip:
 
     def __init__(self, face, camera, verts, poses, fps):
         self.face, self.camera, self.poses, self.fps = face, camera, np.asarray(poses), fps
-        self.lv = T.default_landmark_vertices(face)
+        self.lv = P.default_landmark_vertices(face)
         eyes = eye_meshes(face)
         frames, uv, vis = [], [], []
         for k in range(len(verts)):
@@ -126,8 +132,8 @@ def expr_clip(face, camera):
 
 def _track(clip, frames=None, settings=None):
     frames = clip.frames if frames is None else frames
-    ps = T.init_from_camera(frames[0], clip.face, clip.camera, clip.lv, settings=settings)
-    geo = T.face_geometry(clip.face, ps.ids, ps.vertices, clip.camera)
+    ps = VI.init_from_camera(frames[0], clip.face, clip.camera, clip.lv, settings=settings)
+    geo = P.face_geometry(clip.face, ps.ids, ps.vertices, clip.camera)
     return T.track_frames(frames, ps, geo, settings, clip.fps)
 
 
@@ -171,14 +177,14 @@ def test_detector_finds_the_rendered_face(yaw_clip):
 
 
 def test_skin_points_are_deterministic_spread_and_level_independent(face):
-    lv = T.default_landmark_vertices(face)
-    assert len(lv) > 68 + T.DEFAULT_SKIN_POINTS  # the spread points and the muscles' own
-    assert len(T.skin_points(face, muscles=False)) == T.DEFAULT_SKIN_POINTS
+    lv = P.default_landmark_vertices(face)
+    assert len(lv) > 68 + P.DEFAULT_SKIN_POINTS  # the spread points and the muscles' own
+    assert len(P.skin_points(face, muscles=False)) == P.DEFAULT_SKIN_POINTS
     np.testing.assert_array_equal(lv[:68], face.ibug68)
     skin = lv[68:]
     assert len(np.unique(lv)) == len(lv)
-    np.testing.assert_array_equal(skin, T.skin_points(face))  # deterministic
-    np.testing.assert_array_equal(skin, T.skin_points(generic_face(0)))  # same ids per level
+    np.testing.assert_array_equal(skin, P.skin_points(face))  # deterministic
+    np.testing.assert_array_equal(skin, P.skin_points(generic_face(0)))  # same ids per level
     p = face.vertices[skin]
     d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(p))
     assert d.min() > 0.005  # well spread: no two closer than 5 mm
@@ -191,7 +197,7 @@ def test_skin_points_are_deterministic_spread_and_level_independent(face):
     # forehead's receding skin is farther from the border in 3D than in the image).
     outline = max(boundary_loops(face.faces), key=len)
     gap = np.linalg.norm(p[:, None, :2] - face.vertices[outline][None, :, :2], axis=2).min(1)
-    assert gap.min() > T.SKIN_BORDER_CLEARANCE
+    assert gap.min() > P.SKIN_BORDER_CLEARANCE
 
 
 def test_each_side_of_every_bilateral_muscle_has_its_own_point(face):
@@ -200,7 +206,7 @@ def test_each_side_of_every_bilateral_muscle_has_its_own_point(face):
     alone gave both the menton landmark as nearest)."""
     from facejax.muscles.anatomy import place_muscles
 
-    lv = T.default_landmark_vertices(face)
+    lv = P.default_landmark_vertices(face)
     p = face.vertices[lv]
     insertions = {g.name: g for g in place_muscles(face) if g.kind != "sphincter"}
     for name, left in insertions.items():
@@ -219,7 +225,7 @@ def test_each_side_of_every_bilateral_muscle_has_its_own_point(face):
 
 
 def test_head_pose_recovers_a_known_pose_in_the_camera_convention(face, camera):
-    lv = T.default_landmark_vertices(face)
+    lv = P.default_landmark_vertices(face)
     X = face.vertices[lv]
     pose = np.array([0.1, -0.2, 0.05, 0.004, -0.003, 0.01])
     uv = np.asarray(project(posed_camera(camera, pose[:3], pose[3:]), X))
@@ -304,10 +310,10 @@ def test_shading_that_stays_while_weak_texture_moves():
     gx, gy = np.meshgrid(np.arange(50, 111, 12.0), np.arange(70, 95, 6.0))
     uv = np.stack([gx.ravel(), gy.ravel()], 1)
     n = len(uv)
-    ps = T.PointSet(np.arange(n) + 68, uv, np.ones(n), -np.ones(n, int), "test")
+    ps = P.PointSet(np.arange(n) + 68, uv, np.ones(n), -np.ones(n, int), "test")
     err = {}
-    for shading in (0.0, T.TrackerSettings().shading):
-        tr = T.track_frames(frames, ps, None, T.TrackerSettings(shading=shading))
+    for shading in (0.0, T.TrackerSettings().shading_px):
+        tr = T.track_frames(frames, ps, None, T.TrackerSettings(shading_px=shading))
         err[shading] = np.linalg.norm(tr.uv - (uv[None] + moved[:, None]), axis=2).mean()
     raw, flat = err.values()  # measured 0.10 and 0.04 px
     assert flat <= 0.5 * raw and flat < 0.06, err
@@ -316,7 +322,7 @@ def test_shading_that_stays_while_weak_texture_moves():
 def test_init_from_camera_refines_a_wrong_frame0_pose(yaw_clip):
     # Frame 10 is turned ~13°; start from the identity pose and let the render match find it.
     k = 10
-    ps = T.init_from_camera(yaw_clip.frames[k], yaw_clip.face, yaw_clip.camera, yaw_clip.lv)
+    ps = VI.init_from_camera(yaw_clip.frames[k], yaw_clip.face, yaw_clip.camera, yaw_clip.lv)
     err = hp.rotation_error_deg(ps.pose0[:3], yaw_clip.poses[k, :3])
     assert err < 1.0
     ok = ps.confidence > 0.5
@@ -327,8 +333,8 @@ def test_every_track_lost_is_an_error(yaw_clip):
     frames = yaw_clip.frames[:4].copy()
     frames[2:] = 128  # the face disappears
     with pytest.raises(FacejaxError, match=r"clip\.mp4: every track lost at frame 2"):
-        ps = T.init_from_camera(frames[0], yaw_clip.face, yaw_clip.camera, yaw_clip.lv)
-        geo = T.face_geometry(yaw_clip.face, ps.ids, ps.vertices, yaw_clip.camera)
+        ps = VI.init_from_camera(frames[0], yaw_clip.face, yaw_clip.camera, yaw_clip.lv)
+        geo = P.face_geometry(yaw_clip.face, ps.ids, ps.vertices, yaw_clip.camera)
         T.track_frames(frames, ps, geo, where="clip.mp4")
 
 
@@ -338,8 +344,8 @@ def test_partial_occlusion_is_low_confidence_not_lost(yaw_clip):
     frames[3:, :, 256:] = 30  # the subject's left half of the image goes dark
 
     def run(f):
-        ps = T.init_from_camera(f[0], yaw_clip.face, yaw_clip.camera, yaw_clip.lv)
-        geo = T.face_geometry(yaw_clip.face, ps.ids, ps.vertices, yaw_clip.camera)
+        ps = VI.init_from_camera(f[0], yaw_clip.face, yaw_clip.camera, yaw_clip.lv)
+        geo = P.face_geometry(yaw_clip.face, ps.ids, ps.vertices, yaw_clip.camera)
         return T.track_frames(f, ps, geo)
 
     tr, ref = run(frames), run(clean)
@@ -347,7 +353,7 @@ def test_partial_occlusion_is_low_confidence_not_lost(yaw_clip):
     # Visible in the last frame and clear of the dark edge at u = 256 by a template's half
     # window and the reach of the shading blur the refinement subtracts (10 + 3 x 4 px).
     s = T.TrackerSettings()
-    left = yaw_clip.uv[len(clean) - 1, :, 0] < 256 - s.window // 2 - 3 * s.shading
+    left = yaw_clip.uv[len(clean) - 1, :, 0] < 256 - s.window_size // 2 - 3 * s.shading_px
     assert tr.confidence[-1, right].mean() < 0.1  # hidden: carried, not trusted
     # The visible half keeps its confidence (what the clean clip gives it).
     assert tr.confidence[-1, left].mean() > ref.confidence[-1, left].mean() - 0.05
@@ -360,7 +366,7 @@ def test_partial_occlusion_is_low_confidence_not_lost(yaw_clip):
 def _write_tiny_lbf(path, face):
     """A valid one-stage FacemarkLBF model with zero regression: it returns the mean shape
     (the generic face's iBUG-68, in Haar-box units) inside the face box."""
-    box = T.mean_shape_in_box(face, _Box(133, 110, 245, 245))
+    box = VI.mean_shape_in_box(face, _Box(133, 110, 245, 245))
     c = np.array([133 + 245 / 2, 110 + 245 / 2])
     ms = (box - c) / (245 / 2)
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
@@ -386,10 +392,10 @@ def test_facemark_init_with_a_tiny_model(tmp_path, yaw_clip):
     model = tmp_path / "lbfmodel.yaml"
     _write_tiny_lbf(model, yaw_clip.face)
     f0 = yaw_clip.frames[0]
-    ps = T.init_from_facemark(f0, model, yaw_clip.face, yaw_clip.camera, yaw_clip.lv)
+    ps = VI.init_from_facemark(f0, model, yaw_clip.face, yaw_clip.camera, yaw_clip.lv)
     assert ps.method == "facemark" and ps.npoint == len(yaw_clip.lv)
     box = detect_face(f0)
-    np.testing.assert_allclose(ps.uv[:68], T.mean_shape_in_box(yaw_clip.face, box), atol=1e-3)
+    np.testing.assert_allclose(ps.uv[:68], VI.mean_shape_in_box(yaw_clip.face, box), atol=1e-3)
     # The mean shape in the box lands near the true landmarks of this face.
     assert np.median(np.linalg.norm(ps.uv[:68] - yaw_clip.uv[0, :68], axis=1)) < 8.0
     assert np.all(np.isfinite(ps.uv)) and ps.pose0 is not None
@@ -400,7 +406,7 @@ def test_landmark_file_init_places_skin_points(tmp_path, yaw_clip):
     io.write_landmarks_2d(path, yaw_clip.uv[0, :68])
     uv68 = io.read_landmarks_2d(path)
     np.testing.assert_allclose(uv68, yaw_clip.uv[0, :68], atol=1e-4)
-    ps = T.init_from_landmarks(yaw_clip.frames[0], uv68, yaw_clip.face, yaw_clip.camera,
+    ps = VI.init_from_landmarks(yaw_clip.frames[0], uv68, yaw_clip.face, yaw_clip.camera,
                                yaw_clip.lv)
     # Skin points come from the pose solved from the 68: exact for the model's own face.
     ok = ps.confidence[68:] > 0
@@ -417,9 +423,9 @@ def test_imported_ibug_tracks_give_head_pose(tmp_path, yaw_clip):
     io.write_features_csv(path, yaw_clip.uv[:, :68], np.ones((len(yaw_clip.uv), 68)),
                           np.arange(68))
     table = io.read_tracks(path)
-    tr = T.tracks_from_table(table, yaw_clip.face, None, SIZE, SIZE, yaw_clip.fps)
+    tr = IM.tracks_from_table(table, yaw_clip.face, None, SIZE, SIZE, yaw_clip.fps)
     np.testing.assert_array_equal(tr.vertices, yaw_clip.face.ibug68)
-    geo = T.face_geometry(yaw_clip.face, tr.ids, tr.vertices, yaw_clip.camera)
+    geo = P.face_geometry(yaw_clip.face, tr.ids, tr.vertices, yaw_clip.camera)
     poses, rms = hp.track_head_pose(tr.uv, geo.points, yaw_clip.camera, tr.confidence,
                                     geo.rigid)
     assert hp.rotation_error_deg(poses[:, :3], yaw_clip.poses[:, :3]).max() < 0.01
@@ -431,7 +437,7 @@ def test_imported_ibug_tracks_give_head_pose(tmp_path, yaw_clip):
     vmap = {n: int(v) for n, v in zip(names, yaw_clip.lv[68:78], strict=True)}
     mpath = tmp_path / "map.json"
     mpath.write_text(json.dumps(vmap))
-    tr2 = T.tracks_from_table(io.read_tracks(jpath), yaw_clip.face,
+    tr2 = IM.tracks_from_table(io.read_tracks(jpath), yaw_clip.face,
                               io.read_correspondence(mpath, yaw_clip.face.nvert), SIZE, SIZE)
     assert tr2.scheme == "named" and tr2.names == tuple(names)
     np.testing.assert_array_equal(tr2.vertices, yaw_clip.lv[68:78])
@@ -481,9 +487,9 @@ def test_bad_landmark_files(tmp_path, content, match):
 
 
 @pytest.mark.parametrize("kw, match", [
-    ({"window": 20}, r"window must be odd"),
-    ({"shading": -1.0}, r"shading must be >= 0 px"),
-    ({"shading": float("nan")}, r"shading must be >= 0 px"),
+    ({"window_size": 20}, r"window_size must be odd"),
+    ({"shading_px": -1.0}, r"shading must be >= 0 px"),
+    ({"shading_px": float("nan")}, r"shading must be >= 0 px"),
     ({"ncc_low": 0.9, "ncc_high": 0.8}, r"ncc_low < ncc_high"),
 ])
 def test_bad_tracker_settings(kw, match):
@@ -502,14 +508,14 @@ def test_bad_landmark_json_and_missing_files(tmp_path):
     with pytest.raises(FacejaxError, match=r"nope\.csv: no such landmark file"):
         io.read_landmarks_2d(tmp_path / "nope.csv")
     with pytest.raises(FacejaxError, match=r"no such landmark model file"):
-        T.check_lbf_model(tmp_path / "lbfmodel.yaml")
+        VI.check_lbf_model(tmp_path / "lbfmodel.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("%YAML:1.0\n---\nfoo: 1\n")
     with pytest.raises(FacejaxError, match=r"bad\.yaml: not an OpenCV FacemarkLBF model"):
-        T.check_lbf_model(bad)
+        VI.check_lbf_model(bad)
     bad.write_bytes(b"\x00\x01garbage")
     with pytest.raises(FacejaxError, match=r"bad\.yaml: not an OpenCV FacemarkLBF model"):
-        T.check_lbf_model(bad)
+        VI.check_lbf_model(bad)
 
 
 def test_bad_imported_tracks(tmp_path, face):
@@ -520,7 +526,7 @@ def test_bad_imported_tracks(tmp_path, face):
     p.write_text("frame,landmark,u,v\n" + "".join(f"0,{i},1,2\n" for i in range(60)))
     with pytest.raises(FacejaxError, match=r"t\.csv: has 60 distinct landmarks; expected the "
                                            r"68 iBUG-68 points"):
-        T.tracks_from_table(io.read_tracks(p), face, None, SIZE, SIZE)
+        IM.tracks_from_table(io.read_tracks(p), face, None, SIZE, SIZE)
     p.write_text("frame,landmark,x\n")
     with pytest.raises(FacejaxError, match=r"t\.csv: track CSV needs the columns"):
         io.read_tracks(p)
@@ -548,7 +554,7 @@ def test_track_command_on_a_synthetic_clip_folder(tmp_path, yaw_clip, capsys):
     rc, stdout, err = _run(["track", str(clip / "video.mp4"), "--out", str(out)], capsys)
     assert rc == 0, err
     assert f"results: {out}" in stdout
-    names = sorted(p.name for p in out.iterdir())
+    names = sorted(p.name for p in out.iterdir() if p.name != MARKER)
     assert names == ["confidence.png", "config.json", "features.csv", "features.json",
                      "head_pose.csv", "overlay.mp4"]
     meta = json.loads((out / "features.json").read_text())
@@ -557,7 +563,7 @@ def test_track_command_on_a_synthetic_clip_folder(tmp_path, yaw_clip, capsys):
     assert meta["fps"] == pytest.approx(YAW_FPS) and meta["points"] == n
     assert meta["landmark_vertices"] == [int(v) for v in yaw_clip.lv]
     assert meta["init"]["method"] == "camera+model" and meta["camera_source"] == "camera.json"
-    assert meta["tracker"]["window"] == T.TrackerSettings().window
+    assert meta["tracker"]["window_size"] == T.TrackerSettings().window_size
     feats = io.read_tracks(out / "features.csv")
     assert feats.uv.shape == (len(yaw_clip.frames), n, 2)
     assert np.all((feats.confidence >= 0) & (feats.confidence <= 1))

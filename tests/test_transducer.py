@@ -14,16 +14,18 @@ import pytest
 
 from facejax.errors import FacejaxError
 
+pytestmark = pytest.mark.heavy(2)
+
 NPOINT = 24
 
 
 @pytest.fixture(scope="module")
 def obs():
     import facejax.face.reduced as R
-    from facejax.app.commands.face import build
+    from facejax.face.build import build
     from facejax.fit.observe import Observer
     from facejax.render.camera import orbit_camera
-    from facejax.vision.track import default_landmark_vertices
+    from facejax.vision.points import default_landmark_vertices
 
     b = build({"level": 0})
     m = b.model
@@ -34,10 +36,7 @@ def obs():
     q, _ = np.linalg.qr(modes.reshape(-1, 4))
     basis = jnp.asarray(q.reshape(m.nfree, 3, 4), jnp.float32)
     ones = jnp.ones(4, jnp.float32)
-    if hasattr(R, "with_stiffness"):
-        rb = R.with_stiffness(m, m.rest, basis, ones)
-    else:
-        rb = R.ReducedBasis(m.rest, basis, ones)
+    rb = R.with_stiffness(m, m.rest, basis, ones)
     cam = orbit_camera(480, 480, 0.0, 0.0, 0.6, 30.0, (0.0, 0.0, 0.08))
     return Observer(m, rb, cam, jnp.asarray(default_landmark_vertices(b.face)[:NPOINT]))
 

@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     from scipy.optimize import minimize
 
-    from facejax.app.commands.fit import observer_for
+    from facejax.face.build import build, reduced_basis
     from facejax.face.expressions import expression_controls
     from facejax.fit.frame import FitSettings, FrameData, fit_frames, residual_vector
     from facejax.fit.observe import (
@@ -50,16 +50,18 @@ def main(argv=None) -> int:
         equilibrium_q,
         fit_bounds,
         linearized_at,
+        make_observer,
         observe,
     )
     from facejax.mesh import generic_face
     from facejax.render.scene import framing_camera
-    from facejax.vision.track import default_landmark_vertices
+    from facejax.vision.points import default_landmark_vertices
 
     face = generic_face(args.level)
     cam = framing_camera(face, 384, 384)
     t = time.perf_counter()
-    b, obs = observer_for({"level": args.level}, cam, default_landmark_vertices(face))
+    b = build(args.level)
+    obs = make_observer(b.model, reduced_basis(b), cam, default_landmark_vertices(face))
     setup_s = time.perf_counter() - t
     dtype = obs.basis.origin.dtype
     smile = expression_controls("happiness", 1.0)[FIT_INDEX]

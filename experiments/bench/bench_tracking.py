@@ -40,12 +40,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from facejax.app.commands.face import build_with_basis
 from facejax.atomic import write_json
-from facejax.face.eyes import eye_meshes
+from facejax.face.build import build, reduced_basis
 from facejax.mesh import generic_face
 from facejax.render.camera import frontal_camera, posed_camera, project
 from facejax.render.raster import Mesh, Renderer
+from facejax.render.scene import eye_meshes
+from facejax.vision import init as VI
+from facejax.vision import points as P
 from facejax.vision import track as T
 from facejax.vision.headpose import rotation_error_deg
 from facejax.vision.shape import shape_model
@@ -59,7 +61,7 @@ YAW_DEG = 15.0
 def render_clip(nframe: int):
     face = generic_face(1)
     cam = frontal_camera(SIZE, SIZE)
-    lv = T.default_landmark_vertices(face)
+    lv = P.default_landmark_vertices(face)
     eyes = eye_meshes(face)
     yaw = np.radians(YAW_DEG) * np.sin(2 * np.pi * np.arange(nframe) / nframe)
     frames, truth, vis = [], [], []
@@ -128,9 +130,10 @@ def main(argv=None) -> int:
     write_video(mp4, rendered, FPS)
     frames, _ = read_video(mp4)
     settings = T.TrackerSettings()
-    points = T.init_from_camera(frames[0], face, cam, lv, settings=settings)
-    rigid = T.face_geometry(face, points.ids, points.vertices, cam)
-    b, rb = build_with_basis({"level": 0})
+    points = VI.init_from_camera(frames[0], face, cam, lv, settings=settings)
+    rigid = P.face_geometry(face, points.ids, points.vertices, cam)
+    b = build(0)
+    rb = reduced_basis(b)
     geo = dataclasses.replace(rigid, shape=shape_model(b.face.faces, b.model, rb, rigid.points))
     results: dict = {}
 

@@ -4,7 +4,7 @@ fit's in and out of the training distribution.
     python experiments/bench/bench_transducer.py [--json PATH] [--transducer DIR]
         [--frames N] [--samples N] [--config configs/transducer_vs_gradient.toml]
 
-Runs :func:`facejax.app.transducer_compare.compare_into` (a temporary folder) on the level-0 face:
+Runs :func:`facejax.transducer.compare.compare_into` (a temporary folder) on the level-0 face:
 in_distribution and the out-of-distribution conditions unseen_au_pairs, other_face, wide_pose
 and more_noise, ``--frames`` fitted frames each (gradient = :func:`facejax.fit.frame.
 fit_frames` with the config's ``[fit]``), the transducer alone on ``--samples`` more. Without
@@ -41,9 +41,9 @@ def main(argv=None) -> int:
     warnings.filterwarnings("ignore", message=".*[Jj][Aa][Xx]opt.*")
     import numpy as np
 
-    from facejax.app.transducer_compare import CompareSettings, compare_into
     from facejax.atomic import write_json
     from facejax.config import apply_overrides, load_config
+    from facejax.transducer.compare import CompareSettings, compare_into
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", help="write the results here as JSON")

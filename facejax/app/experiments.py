@@ -6,11 +6,9 @@ each name to a function ``kind(cfg, out_dir, progress) -> metrics`` that writes 
 JSON-able dict of deterministic figures: the same config and seed give the same metrics on
 CPU. Wall times go under the metrics' ``"timings_s"`` key, which the runner moves into
 ``timings.json``. ``progress`` is a rich ``Progress`` (or :class:`NullProgress`): kinds add
-their own tasks to it. Other issues register their kinds with :func:`register_kind` (``fit``,
-``train``, ``compare``); until then those names are a one-line error.
+their own tasks to it.
 
-A results folder (built under a temporary name beside ``--out`` and renamed onto it when
-complete, so it appears whole or not at all)::
+A results folder (written as :mod:`facejax.app.outputs` describes: whole or not at all)::
 
   config.toml        the resolved config (facejax.config.dump_toml): `facejax run` reruns it
   config.json        the same as JSON (facejax.config.config_to_dict; load_config reads it)
@@ -34,18 +32,35 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import datetime
 import io
 import json
 import math
 import os
+import platform
 import re
 import shutil
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Mapping
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from facejax.app.outputs import NullProgress
+import cv2
+import jax
+import numpy as np
+
+from facejax.app.commands.fit import fit_into, track_video
+from facejax.app.commands.neck import fit_into as neck_fit_into
+from facejax.app.commands.neck import simulate_into as neck_simulate_into
+from facejax.app.commands.simulate import clip_summary, write_clip_media, write_clip_tables
+from facejax.app.commands.synth import write_clip_folder
+from facejax.app.commands.track import TrackOptions, check_inputs, track_into
+from facejax.app.outputs import check_out, results_folder, versions
+from facejax.app.progress import NullProgress, rollout_integrator
+from facejax.atomic import atomic_folder, write_json, write_text
 from facejax.config import (
     Config,
     apply_overrides,
@@ -54,25 +69,33 @@ from facejax.config import (
     recording_reads,
     unread_keys,
 )
+from facejax.config.choices import COMMANDS
 from facejax.errors import FacejaxError
+from facejax.face.build import MuscleParams, build_from_config
+from facejax.face.expressions import expression_timeline, load_timeline
+from facejax.face.integrate import EquilibriumSolver
+from facejax.face.simulation import (
+    divergence_error,
+    integrator_from_config,
+    neutral_state,
+    rollout_timeline,
+)
+from facejax.fit.frame import FitSettings
+from facejax.neck.inverse import quat_to_matrix
+from facejax.plotting import pyplot
+from facejax.synth import MAX_NOISE, head_motion
+from facejax.tissue.lattice import TissueParams
+from facejax.transducer.compare import compare_into
+from facejax.transducer.model import load_transducer
+from facejax.transducer.pipeline import train_into
+from facejax.vision.metrics import tracking_error
+from facejax.vision.track import TrackerSettings
 
 Kind = Callable[[Config, Path, Any], dict]
 
-KINDS: dict[str, Kind] = {}
-# Kinds other issues register: the name, and who provides it (for the error until they do).
-PLANNED: dict[str, str] = {}  # kinds another issue will provide: name -> who (for the error)
 SWEEP_SUFFIX = ".sweep-part"
 # Keys the runner itself reads (the kinds do not).
 RUNNER_KEYS = ("experiment.command", "experiment.description", "output.dir", "output.force")
-
-
-def register_kind(name: str, fn: Kind | None = None):
-    """Register ``fn`` as the experiment kind ``name`` (also usable as a decorator)."""
-    def add(f: Kind) -> Kind:
-        KINDS[name] = f
-        return f
-
-    return add if fn is None else add(fn)
 
 
 # ----------------------------------------------------------------------------- environment
@@ -81,8 +104,6 @@ def register_kind(name: str, fn: Kind | None = None):
 def git_commit(path: str | os.PathLike | None = None) -> dict | None:
     """``{"commit", "dirty"}`` of the git checkout holding ``path`` (default: this package),
     or None when it is not in one (an installed wheel) or git is missing."""
-    import subprocess
-
     where = Path(path) if path is not None else Path(__file__).resolve().parent
     try:
         commit = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"],
@@ -99,14 +120,6 @@ def git_commit(path: str | os.PathLike | None = None) -> dict | None:
 
 def environment() -> dict:
     """What ran: package versions, python, platform, jax backend and devices, git commit."""
-    import datetime
-    import platform
-    import sys
-
-    import jax
-
-    from facejax.app.outputs import versions
-
     env = {"versions": versions(), "python": sys.version.split()[0],
            "platform": platform.platform(), "machine": platform.machine(),
            "jax_backend": jax.default_backend(),
@@ -117,18 +130,11 @@ def environment() -> dict:
            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
     for name in ("optax", "optimistix", "lineax", "scipy", "matplotlib", "mujoco"):
         env["versions"].setdefault(name, _package_version(name))
-    try:
-        import cv2
-
-        env["versions"]["opencv"] = cv2.__version__
-    except ImportError:
-        env["versions"]["opencv"] = None
+    env["versions"]["opencv"] = cv2.__version__
     return env
 
 
 def _package_version(name: str) -> str | None:
-    from importlib import metadata
-
     try:
         return metadata.version(name)
     except metadata.PackageNotFoundError:
@@ -140,23 +146,14 @@ def _package_version(name: str) -> str | None:
 
 def kind_of(cfg: Config, source: str = "config") -> Kind:
     """The registered function of ``cfg.experiment.command`` (a one-line error otherwise)."""
-    import facejax.app.commands.transducer  # noqa: F401  (registers the train and compare kinds)
-
     name = cfg.experiment.command
     if name is None:
         raise FacejaxError(f"{source}: experiment.command: expected what to run ("
-                           f"{', '.join(sorted(set(KINDS) | set(PLANNED)))}), got none")
-    if name not in KINDS:
-        who = PLANNED.get(name)
-        later = f"; it comes with {who}" if who else ""
-        raise FacejaxError(f"{source}: experiment.command: the kind {name!r} is not available "
-                           f"yet{later}")
+                           f"{', '.join(sorted(KINDS))}), got none")
     return KINDS[name]
 
 
 def _jsonable(obj):
-    import numpy as np
-
     if isinstance(obj, Mapping):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
@@ -173,8 +170,6 @@ def _jsonable(obj):
 
 
 def _write_config(folder: Path, cfg: Config) -> None:
-    from facejax.atomic import write_json, write_text
-
     write_text(folder / "config.toml", dump_toml(cfg))
     write_json(folder / "config.json", config_to_dict(cfg))
 
@@ -182,8 +177,6 @@ def _write_config(folder: Path, cfg: Config) -> None:
 def run_one(cfg: Config, folder: Path, progress=None, source: str = "config") -> dict:
     """Run the kind of ``cfg`` (no sweep) into the existing, empty ``folder``: the kind's files,
     then config.toml/.json, metrics.json, timings.json. Returns the metrics."""
-    from facejax.atomic import write_json
-
     kind = kind_of(cfg, source)
     t0 = time.perf_counter()
     with recording_reads() as reads:
@@ -208,16 +201,11 @@ def run(cfg: Config, out: str | os.PathLike, force: bool = False, progress=None,
     Returns the metrics (a sweep: ``{"points": n, "summary": [rows]}``). An existing ``out`` is
     replaced only when empty or an earlier facejax results folder, unless ``force``.
     """
-    from facejax.app.outputs import check_out
-    from facejax.atomic import atomic_path, write_json
-
     out = Path(out)
     if cfg.sweep.axes:
         return run_sweep(cfg, out, force, progress, source)
     kind_of(cfg, source)
-    check_out(out, force)
-    with atomic_path(out) as tmp:
-        tmp.mkdir(parents=True)
+    with results_folder(out, "run", force) as tmp:
         write_json(tmp / "environment.json", environment())
         return run_one(cfg, tmp, progress, source)
 
@@ -299,16 +287,13 @@ def _finished(folder: Path) -> dict | None:
 def run_sweep(cfg: Config, out: Path, force: bool = False, progress=None,
               source: str = "config") -> dict:
     """Run every point of ``cfg.sweep`` (see the module docstring); resumes a killed run."""
-    from facejax.app.outputs import check_out
-    from facejax.atomic import atomic_path, write_json, write_text
-
     configs = sweep_configs(cfg, source)
     for c in configs:
         kind_of(c, source)
     names = point_names(cfg)
     points = cfg.sweep.points()
     out = Path(out)
-    check_out(out, force)
+    check_out(out, "run", force)
     work = out.parent / f".{out.name}{SWEEP_SUFFIX}"
     resumed = False
     if work.is_dir():
@@ -336,8 +321,7 @@ def run_sweep(cfg: Config, out: Path, force: bool = False, progress=None,
                 shutil.rmtree(folder)
             progress.update(task, description=f"sweep: {name}")
             try:
-                with atomic_path(folder) as tmp:
-                    tmp.mkdir()
+                with atomic_folder(folder) as tmp:
                     metrics = run_one(pcfg, tmp, progress, f"{source} [{name}]")
             except FacejaxError as err:
                 raise FacejaxError(f"sweep point {name}: {err}") from None
@@ -351,7 +335,8 @@ def run_sweep(cfg: Config, out: Path, force: bool = False, progress=None,
         {"name": n, "values": _jsonable(p)} for n, p in zip(names, points, strict=True)],
         "skipped_finished": skipped})
     progress.update(task, description=f"sweep: {len(points)} points")
-    with atomic_path(out) as tmp:
+    with results_folder(out, "run", force) as tmp:
+        os.rmdir(tmp)
         os.replace(work, tmp)
     return {"points": len(points), "skipped": skipped, "summary": rows}
 
@@ -370,8 +355,6 @@ def _path(key: str, value: str | None, what: str, kind: str) -> Path:
 
 
 def _timeline(cfg: Config, kind: str):
-    from facejax.face.expressions import expression_timeline, load_timeline
-
     e = cfg.experiment
     if e.expression is not None:
         return expression_timeline(e.expression, 1.0, cfg.video.duration)
@@ -381,78 +364,26 @@ def _timeline(cfg: Config, kind: str):
     return load_timeline(_path("experiment.timeline", e.timeline, "a timeline file", kind))
 
 
-def build_face(cfg: Config):
-    """The face, lattice and model of ``cfg`` (face, tissue and muscles sections): a
-    :class:`facejax.app.commands.face.Built`."""
-    import numpy as np
-
-    from facejax.app.commands.face import Built, face_spec, load_spec
-    from facejax.face.integrate import stable_time_step
-    from facejax.face.model import build_face_model
-    from facejax.tissue.lattice import build_lattice
-
-    f = cfg.face
-    spec = face_spec(_Args(**f.spec()))
-    if cfg.integrator.dtype == "float64":
-        import jax
-
-        if not jax.config.jax_enable_x64:
-            raise FacejaxError("integrator.dtype: expected float32 unless JAX_ENABLE_X64=1 is "
-                               "set, got 'float64'")
-    dtype = np.float64 if cfg.integrator.dtype == "float64" else np.float32
-    times = {}
-    t = time.perf_counter()
-    face = load_spec(spec)
-    times["face_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    params = cfg.tissue.params()
-    lattice = build_lattice(face, params)
-    m = cfg.muscles
-    model = build_face_model(face, params, lattice=lattice, dtype=dtype,
-                             fmax_scale=m.fmax_scale, tau_activation=(m.tau_act, m.tau_deact))
-    times["lattice_model_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    dt = float(stable_time_step(model))
-    times["stable_dt_s"] = time.perf_counter() - t
-    return Built(face, params, lattice, model, dt, times), spec
-
-
-@dataclasses.dataclass
-class _Args:
-    """The face options of the face commands (read by ``facejax.app.commands.face.face_spec``)."""
-
-    level: int | None = None
-    mesh: str | None = None
-    landmarks: str | None = None
-    units: str | None = None
-
-
 def _rollout(b, tl, cfg: Config, progress, kind: str):
     """The rollout of ``tl`` with ``[integrator]``: its stepper, and its equilibrium options
     for the neutral start."""
-    from facejax.app.outputs import rollout_integrator
-    from facejax.face.simulation import neutral_state, rollout_timeline
-
     fps, duration = cfg.video.fps, cfg.video.duration
     nframe = int(round(duration * fps))
     integrator = rollout_integrator(
         progress, b.model, cfg.integrator.kind,
-        lambda tick: cfg.integrator.integrator(b.model, fps, on_progress=tick), f"{kind}: ")
+        lambda tick: integrator_from_config(cfg.integrator, b.model, fps, on_progress=tick),
+        f"{kind}: ")
     task = progress.add_task(f"{kind}: rollout ({cfg.integrator.kind}), {nframe} frames",
                              total=nframe)
     try:
-        start = neutral_state(b.model, cfg.integrator.equilibrium_solver())
+        start = neutral_state(b.model, EquilibriumSolver.from_config(cfg.integrator))
         return rollout_timeline(b.model, tl, fps, duration, integrator,
                                 start=start, on_chunk=lambda n: progress.advance(task, n))
     except (RuntimeError, ValueError) as err:
-        from facejax.app.outputs import diverged
-
-        raise diverged(err) from None
+        raise divergence_error(err) from None
 
 
 def _clip_metrics(b, clip, fps: float) -> dict:
-    from facejax.app.commands.simulate import clip_summary
-
     s = clip_summary(b, clip, fps, "", {})
     fig = s.pop("model")
     for k in ("realtime_factor", "timings_s", "integrator"):
@@ -464,11 +395,7 @@ def _clip_metrics(b, clip, fps: float) -> dict:
 
 def _plot_clip(path: Path, clip, model, title: str, dpi: int) -> None:
     """Skin displacement (max, mean) and the muscle activations over time."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
+    plt = pyplot()
 
     d = np.linalg.norm(clip.skin - clip.skin[0], axis=2) * 1e3
     fig, (a, b) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, layout="constrained")
@@ -496,8 +423,6 @@ def _plot_clip(path: Path, clip, model, title: str, dpi: int) -> None:
 def _sheet_frames(tl, times, most: int = 8) -> list[int]:
     """Contact-sheet frames: the first, then each keyframed pose (mid-hold when a keyframe is
     held), else evenly spaced."""
-    import numpy as np
-
     times = np.asarray(times)
     t = [0.0]
     vals, kt = np.asarray(tl.values), np.asarray(tl.times)
@@ -514,7 +439,6 @@ def _sheet_frames(tl, times, most: int = 8) -> list[int]:
     return [int(i) for i in idx]
 
 
-@register_kind("simulate")
 def kind_simulate(cfg: Config, out: Path, progress) -> dict:
     """Roll the face out under ``experiment.expression`` or ``experiment.timeline`` for
     ``video.duration`` s at ``video.fps`` (the timeline file's own fps and duration are not
@@ -525,9 +449,6 @@ def kind_simulate(cfg: Config, out: Path, progress) -> dict:
     (``camera.width`` pixels square, ``video.fourcc``, ``video.supersample``, the landmarks
     drawn with ``video.overlay_landmarks``); with ``output.contact_sheet`` contact_sheet.png;
     face_final.EXT for each of ``output.meshes``; with ``output.plots`` displacement.png."""
-    from facejax.app.commands.simulate import clip_summary, write_clip_media, write_clip_tables
-    from facejax.atomic import write_json
-
     tl = _timeline(cfg, "simulate")
     size = cfg.camera.width
     if (cfg.output.video or cfg.output.contact_sheet) and cfg.camera.height != size:
@@ -538,7 +459,8 @@ def kind_simulate(cfg: Config, out: Path, progress) -> dict:
                            f"{size}")
     timings = {}
     task = progress.add_task("simulate: building face, lattice, muscles", total=1)
-    b, spec = build_face(cfg)
+    b = build_from_config(cfg)
+    spec = b.spec
     timings["build_s"] = sum(b.times.values())
     progress.advance(task)
     t = time.perf_counter()
@@ -567,7 +489,6 @@ def kind_simulate(cfg: Config, out: Path, progress) -> dict:
             "timings_s": timings}
 
 
-@register_kind("synth")
 def kind_synth(cfg: Config, out: Path, progress) -> dict:
     """A synthetic clip with its ground truth, as ``facejax synth``: the timeline (or
     expression) of ``experiment``, ``camera.width`` x ``camera.height`` frames at
@@ -577,7 +498,6 @@ def kind_synth(cfg: Config, out: Path, progress) -> dict:
     ``video.supersample``, the rollout of ``[integrator]``. Files: video.mp4, camera.json,
     clip.json, face_neutral.ply, truth/, summary.json; with ``output.contact_sheet``
     contact_sheet.png."""
-    from facejax.app.commands import synth as S
 
     tl = _timeline(cfg, "synth")
     v = cfg.video
@@ -585,26 +505,27 @@ def kind_synth(cfg: Config, out: Path, progress) -> dict:
     if not (64 <= w <= 4096 and 64 <= h <= 4096):
         raise FacejaxError(f"camera.width, camera.height: expected 64-4096 pixels for the synth "
                            f"kind, got {w} x {h}")
-    if v.noise_sigma > S.MAX_NOISE:
-        raise FacejaxError(f"video.noise_sigma: expected at most {S.MAX_NOISE} for the synth "
+    if v.noise_sigma > MAX_NOISE:
+        raise FacejaxError(f"video.noise_sigma: expected at most {MAX_NOISE} for the synth "
                            f"kind, got {v.noise_sigma:g}")
     if v.head_rotation_deg > 60:
         raise FacejaxError(f"video.head_rotation_deg: expected 0-60 degrees for the synth kind, "
                            f"got {v.head_rotation_deg:g}")
     timings = {}
     task = progress.add_task("synth: building face, lattice, muscles", total=1)
-    b, spec = build_face(cfg)
+    b = build_from_config(cfg)
+    spec = b.spec
     timings["build_s"] = sum(b.times.values())
     progress.advance(task)
     t = time.perf_counter()
     clip = _rollout(b, tl, cfg, progress, "synth")
     timings["rollout_s"] = time.perf_counter() - t
     seed = cfg.experiment.seed
-    poses = S.head_motion(v.head_motion, v.head_rotation_deg, clip.times, seed, v.duration)
+    poses = head_motion(v.head_motion, v.head_rotation_deg, clip.times, seed, v.duration)
     if v.head_motion == "random" and v.head_translation_m > 0 and v.head_rotation_deg > 0:
         poses[:, 3:] *= v.head_translation_m / (0.004 * v.head_rotation_deg / 15.0)
     task = progress.add_task("synth: rendering", total=len(clip.times))
-    summary = S.write_clip_folder(out, b, clip, spec, v.fps, (w, h), poses, None,
+    summary = write_clip_folder(out, b, clip, spec, v.fps, (w, h), poses, None,
                                   v.noise_sigma, seed, False,
                                   tick=lambda: progress.advance(task), fourcc=v.fourcc,
                                   supersample=v.supersample, sheet=cfg.output.contact_sheet,
@@ -618,7 +539,6 @@ def kind_synth(cfg: Config, out: Path, progress) -> dict:
     return metrics
 
 
-@register_kind("track")
 def kind_track(cfg: Config, out: Path, progress) -> dict:
     """Track ``experiment.input`` (a video) as ``facejax track``: ``tracking.init`` (auto: the
     camera.json beside the video, else the Haar box; camera; facemark with
@@ -628,10 +548,6 @@ def kind_track(cfg: Config, out: Path, progress) -> dict:
     ``camera.fov_deg`` (nominal camera), the face of ``face``. With a synthetic clip's
     truth/landmarks2d.csv beside the video, the metrics add the pixel error. Files:
     features.csv, head_pose.csv, features.json, overlay.mp4, confidence.png."""
-    import argparse
-
-    from facejax.app.commands import track as TR
-
     video = _path("experiment.input", cfg.experiment.input, "a video file", "track")
     t = cfg.tracking
     if t.window_size < 5 or t.window_size % 2 == 0 or t.window_size > 61:
@@ -648,16 +564,16 @@ def kind_track(cfg: Config, out: Path, progress) -> dict:
         raise FacejaxError(f"camera.fov_deg: expected 1-170 degrees for the track kind, got "
                            f"{cfg.camera.fov_deg:g}")
     f = cfg.face
-    args = argparse.Namespace(
-        video=str(video), out=str(out), force=True, camera=cfg.camera.file, clip=None,
+    f = cfg.face
+    opts = TrackOptions(
+        video=str(video), camera=cfg.camera.file,
         landmark_model=t.landmark_model if t.init == "facemark" else None,
-        landmarks=t.landmarks_file if t.init == "file" else None,
-        import_tracks=None, correspondence=None, fov=cfg.camera.fov_deg,
+        landmarks=t.landmarks_file if t.init == "file" else None, fov=cfg.camera.fov_deg,
         level=f.level if f.mesh is None else None, mesh=f.mesh, landmarks_3d=f.landmarks,
         units=f.units, skin_points=t.extra_points, window=t.window_size,
         no_shape_prior=not t.shape_prior)
-    inputs = TR._inputs(args)
-    meta = TR.track_into(out, args, inputs, progress, settings=t.tracker_settings())
+    meta = track_into(out, opts, check_inputs(opts), progress,
+                      settings=TrackerSettings.from_config(t))
     metrics = {k: v for k, v in meta["summary"].items() if k != "track_fps"}
     metrics.update(frames=meta["frames"], points=meta["points"], init=meta["init"]["method"])
     truth = video.parent / "truth" / "landmarks2d.csv"
@@ -668,10 +584,6 @@ def kind_track(cfg: Config, out: Path, progress) -> dict:
 
 def _track_error(features: Path, truth: Path, npoint: int) -> dict:
     """Pixel error of tracked points (confidence > 0) against a synthetic clip's truth."""
-    import numpy as np
-
-    from facejax.vision.track import tracking_error
-
     def table(path, cols):
         with open(path, newline="") as fh:
             rows = list(csv.DictReader(fh))
@@ -693,7 +605,6 @@ def _neck_metrics(summary: dict, keys) -> dict:
     return {k: summary[k] for k in keys if k in summary}
 
 
-@register_kind("fit")
 def kind_fit(cfg: Config, out: Path, progress) -> dict:
     """Fit as ``facejax fit``: ``experiment.input`` (a video, a ``facejax track`` folder or its
     features.csv); without an input, a clip is first synthesized from the experiment's timeline
@@ -703,11 +614,6 @@ def kind_fit(cfg: Config, out: Path, progress) -> dict:
     weights, pose, warm_start, batch_frames, level). Files: fit/ (activations.csv,
     activations_std.csv, aus.csv, head_pose.csv, summary.json, identifiability.json, plots,
     resynthesis.mp4)."""
-    import argparse
-
-    from facejax.app.commands.fit import _track_video, fit_into
-    from facejax.fit.frame import FitSettings
-
     f = cfg.fit
     feats = None
     if cfg.experiment.input is not None:
@@ -719,15 +625,18 @@ def kind_fit(cfg: Config, out: Path, progress) -> dict:
                            "clip) for the fit kind, got none")
     else:
         kind_synth(cfg, out / "clip", progress)
-        feats = _track_video(out / "clip" / "video.mp4", out / "tracking", progress,
-                             cfg.tracking.tracker_settings())
+        feats = track_video(out / "clip" / "video.mp4", out / "tracking", progress,
+                            TrackerSettings.from_config(cfg.tracking))
+        feats.clip_folder = out / "clip"
         inp = out / "tracking"
-    args = argparse.Namespace(input=str(inp), config=None, solver=None, method=f.method,
-                              transducer=f.transducer, level=f.level, max_frames=None,
-                              mode=f.mode)
+    transducer = load_transducer(f.transducer) if f.method != "gradient" else None
     (out / "fit").mkdir(parents=True, exist_ok=True)
-    s = fit_into(out / "fit", args, progress, feats=feats,
-                 settings=FitSettings.from_config(f))
+    # The clip's model options: the fit's model is the one that made a synthesized clip.
+    s = fit_into(out / "fit", inp, progress, feats=feats, settings=FitSettings.from_config(f),
+                 method=f.method, mode=f.mode, transducer=transducer,
+                 face=None if f.level is None else {"level": f.level},
+                 tissue=TissueParams.from_config(cfg.tissue),
+                 muscles=MuscleParams.from_config(cfg.muscles))
     keep = ("frames", "mode", "solver", "mean_residual_px", "seconds_per_frame",
             "frames_not_converged", "errors_vs_truth", "unidentifiable", "reduced_rank")
     metrics = {k: s[k] for k in keep}
@@ -737,17 +646,15 @@ def kind_fit(cfg: Config, out: Path, progress) -> dict:
     return {**metrics, "timings_s": s["timings_s"]}
 
 
-@register_kind("neck_simulate")
 def kind_neck_simulate(cfg: Config, out: Path, progress) -> dict:
     """Simulate the neck of ``[neck]`` as ``facejax neck simulate``. Files: bodies.csv,
     activations.csv, summary.json; with ``output.video`` neck.mp4; with ``output.plots``
     skull.png (skull rotation and mean activation over time)."""
-    from facejax.app.commands.neck import simulate_into
 
     neck = cfg.neck.as_dict()
     task = progress.add_task("neck simulate", total=3 + cfg.output.video)
     t = time.perf_counter()
-    summary = simulate_into(out, neck, video=cfg.output.video,
+    summary = neck_simulate_into(out, neck, video=cfg.output.video,
                             stage=lambda what: progress.advance(task))
     progress.update(task, completed=3 + cfg.output.video)
     elapsed = time.perf_counter() - t
@@ -761,13 +668,8 @@ def kind_neck_simulate(cfg: Config, out: Path, progress) -> dict:
 
 
 def _plot_neck(out: Path, dpi: int) -> None:
-    import matplotlib
+    plt = pyplot()
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from facejax.neck.inverse import quat_to_matrix
 
     with open(out / "bodies.csv", newline="") as fh:
         rows = [r for r in csv.DictReader(fh) if r["body"] == "skull"]
@@ -797,13 +699,11 @@ def _plot_neck(out: Path, dpi: int) -> None:
     plt.close(fig)
 
 
-@register_kind("neck_fit")
 def kind_neck_fit(cfg: Config, out: Path, progress) -> dict:
     """Fit the 72 neck activations to the head poses of ``experiment.input`` (facejax track's
     head_pose.csv, or time + skull orientation columns) as ``facejax neck fit`` (poses relative
     to the first frame). Files: activations/excitations/forces CSV and .sto, residuals.csv,
     summary.json."""
-    from facejax.app.commands.neck import fit_into
 
     poses = _path("experiment.input", cfg.experiment.input, "a head-pose CSV", "neck_fit")
     task = progress.add_task("neck fit: static optimisation", total=2)
@@ -813,10 +713,33 @@ def kind_neck_fit(cfg: Config, out: Path, progress) -> dict:
         progress.update(task, description=f"neck fit: {what}")
 
     t = time.perf_counter()
-    summary = fit_into(out, cfg.neck.as_dict(), poses, stage=stage, source=poses)
+    summary = neck_fit_into(out, cfg.neck.as_dict(), poses, stage=stage, source=poses)
     progress.update(task, completed=2)
     return {**_neck_metrics(summary, (
         "frames", "dynamic", "static_pose_error_deg_max", "static_residual_torque_max_Nm",
         "sim_pose_rmse_deg", "sim_pose_error_deg_max", "unreachable_frames",
         "mean_activation", "missing_pose_frames")),
         "timings_s": {"neck_fit_s": time.perf_counter() - t}}
+
+
+def kind_train(cfg: Config, out: Path, progress) -> dict:
+    """Train a transducer as ``facejax transducer train`` (the [transducer] section; face,
+    tissue, muscles, camera). Files: the transducer folder's (transducer.eqx/.json,
+    dataset.npz/.json, history.csv, training_curve.png, summary.json)."""
+    return train_into(out, cfg, progress)
+
+
+def kind_compare(cfg: Config, out: Path, progress) -> dict:
+    """Transducer vs gradient vs hybrid fitting on in- and out-of-distribution clips
+    (facejax.transducer.compare). Files: comparison.csv, comparison.md, comparison.png,
+    the trained transducer in transducer/."""
+    return compare_into(out, cfg, progress)
+
+
+KINDS: dict[str, Kind] = {
+    "simulate": kind_simulate, "synth": kind_synth, "track": kind_track, "fit": kind_fit,
+    "train": kind_train, "compare": kind_compare, "neck_simulate": kind_neck_simulate,
+    "neck_fit": kind_neck_fit}
+if tuple(KINDS) != COMMANDS:  # the schema's experiment.command names are these kinds
+    raise ImportError(f"facejax.app.experiments.KINDS {tuple(KINDS)} differ from "
+                      f"facejax.config.choices.COMMANDS {COMMANDS}")

@@ -12,11 +12,15 @@ A control vector is a (ncontrol,) array in :data:`CONTROL_NAMES` order.
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Mapping
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from facejax.errors import FacejaxError
+from facejax.face.model import Controls
 from facejax.muscles.anatomy import MUSCLE_NAMES
 
 JAW_OPEN_MAX = 0.5  # rad (≈ 29°, SCIENCE.md §2: the jaw opens up to ~25–30°)
@@ -41,8 +45,6 @@ def control_bounds() -> tuple[np.ndarray, np.ndarray]:
 def control_index(name: str, where: str = "control") -> int:
     """Position of ``name`` in :data:`CONTROL_NAMES`; a clear error for an unknown name."""
     if name not in _INDEX:
-        import difflib
-
         near = difflib.get_close_matches(name, CONTROL_NAMES, n=1)
         hint = f" (did you mean '{near[0]}'?)" if near else ""
         raise FacejaxError(f"{where}: unknown control '{name}'{hint}; "
@@ -81,10 +83,6 @@ def face_controls(model, vec):
 
     vec: (ncontrol,) in :data:`CONTROL_NAMES` order. External forces are zero.
     """
-    import jax.numpy as jnp
-
-    from facejax.face.model import Controls
-
     vec = jnp.asarray(vec, model.rest.dtype)
     c = Controls.zeros(model)
     return Controls(external=c.external, jaw=vec[_INDEX["jaw_open"]],
@@ -95,6 +93,4 @@ def face_controls(model, vec):
 
 def face_controls_sequence(model, vecs):
     """:class:`~facejax.face.model.Controls` with a leading frame axis from (nframe, ncontrol)."""
-    import jax
-
     return jax.vmap(lambda v: face_controls(model, v))(vecs)

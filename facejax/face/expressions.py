@@ -30,10 +30,12 @@ fear 1+2+4+5+7+20+26, anger 4+5+7+23, disgust 9+15+16 (with per-AU intensities b
     aus = {AU12 = 0.7, AU26 = 0.3}                        # ... and/or action units
     activations = {zygomaticus_major_l = 0.6, jaw_open = 0.1}  # ... and/or raw controls
 
-A keyframe's controls are ``intensity × (preset + AUs + activations)``, clipped to the control
-bounds. Between keyframes the controls move from one keyframe's values to the next's along the
-easing curve of the later keyframe: ``linear``, ``smooth`` (cubic smoothstep, the default),
-``ease_in_out`` (quintic, C²), ``ease_in``, ``ease_out`` or ``step`` (jump at the later key).
+A keyframe's controls are ``intensity × (preset + AUs + activations)``; each AU intensity is in
+[0, 1] and each raw activation within its control's bounds (else an error), and their sum is
+clipped to the control bounds. Between keyframes the controls move from one keyframe's values
+to the next's along the easing curve of the later keyframe: ``linear``, ``smooth`` (cubic
+smoothstep, the default), ``ease_in_out`` (quintic, C²), ``ease_in``, ``ease_out`` or ``step``
+(jump at the later key).
 Before the first keyframe the controls hold its values, and after the last they hold the last's.
 """
 
@@ -47,8 +49,15 @@ from pathlib import Path
 
 import numpy as np
 
+from facejax.config.choices import EXPRESSIONS as EXPRESSION_NAMES
 from facejax.errors import FacejaxError
-from facejax.face.controls import CONTROL_NAMES, NCONTROL, clip_controls, control_index
+from facejax.face.controls import (
+    CONTROL_NAMES,
+    NCONTROL,
+    clip_controls,
+    control_bounds,
+    control_index,
+)
 from facejax.muscles.anatomy import BILATERAL
 
 # AU -> {muscle (bilateral base name) or control name: weight}, with a short FACS name.
@@ -87,6 +96,9 @@ EXPRESSIONS: dict[str, dict[str, float]] = {
     "anger": {"AU4": 1.0, "AU5": 0.7, "AU7": 0.8, "AU23": 1.0},
     "disgust": {"AU9": 1.0, "AU15": 0.6, "AU16": 0.7},
 }
+if tuple(EXPRESSIONS) != EXPRESSION_NAMES:  # the schema's names are these presets
+    raise ImportError(f"facejax.face.expressions.EXPRESSIONS {tuple(EXPRESSIONS)} differ from "
+                      f"facejax.config.choices.EXPRESSIONS {EXPRESSION_NAMES}")
 BASIC_EXPRESSIONS = ("happiness", "sadness", "surprise", "fear", "anger", "disgust")
 EASINGS = ("linear", "smooth", "ease_in_out", "ease_in", "ease_out", "step")
 
@@ -108,6 +120,8 @@ def au_controls(aus: Mapping[str, float], where: str = "aus", clip: bool = True)
             raise FacejaxError(f"{where}.{key}: unknown action unit; known: "
                                f"{', '.join(ACTION_UNITS)}")
         v = _number(value, f"{where}.{key}")
+        if not 0.0 <= v <= 1.0:
+            raise FacejaxError(f"{where}.{key}: expected an intensity in [0, 1], got {v:g}")
         for target, w in ACTION_UNITS[au][1].items():
             _add(vec, target, w * v)
     return clip_controls(vec) if clip else vec
@@ -260,9 +274,14 @@ def timeline_from_dict(data: Mapping, source: str = "<timeline>") -> Timeline:
             if table in kf and not isinstance(kf[table], dict):
                 raise FacejaxError(f"{where}.{table}: expected a table like {{AU12 = 0.7}}")
         vec += au_controls(kf.get("aus", {}), f"{where}.aus", clip=False)
+        lo, hi = control_bounds()
         for name, value in kf.get("activations", {}).items():
-            vec[control_index(name, f"{where}.activations")] += _number(
-                value, f"{where}.activations.{name}")
+            i = control_index(name, f"{where}.activations")
+            v = _number(value, f"{where}.activations.{name}")
+            if not lo[i] <= v <= hi[i]:
+                raise FacejaxError(f"{where}.activations.{name}: expected a number in "
+                                   f"[{lo[i]:g}, {hi[i]:g}], got {v:g}")
+            vec[i] += v
         e = kf.get("easing", default_easing)
         if e not in EASINGS:
             raise FacejaxError(f"{where}.easing: expected one of {', '.join(EASINGS)}, got {e!r}")

@@ -98,24 +98,3 @@ def pupil_centres(face: FaceMesh, yaw: float = 0.0, pitch: float = 0.0) -> np.nd
     """(2, 3) m: the centre of each pupil on its eyeball's surface (a trackable feature)."""
     c, r = eye_geometry(face)
     return c + r[:, None] * gaze_direction(yaw, pitch)
-
-
-def eye_meshes(face: FaceMesh, yaw: float = 0.0, pitch: float = 0.0, transform=None) -> list:
-    """Renderable eyeballs (:func:`facejax.render.raster.eye_sphere`) looking along the gaze.
-
-    transform: optional (R (3, 3), t (3,)) rigid head pose applied to the eyes.
-    Empty for a face without canthus landmarks.
-    """
-    from facejax.render.raster import eye_sphere
-
-    need = [f"{c}canthion_{side}" for c in ("endo", "exo") for side in SIDES]
-    if not all(k in face.landmarks for k in need):
-        return []  # a mesh without eye landmarks: nothing to place the eyes by
-    c, r = eye_geometry(face)
-    g = gaze_direction(yaw, pitch)
-    if transform is not None:
-        rot, t = transform
-        c = c @ np.asarray(rot).T + t
-        g = np.asarray(rot) @ g
-    return [eye_sphere(c[k], r[k], g, iris_radius=0.5 * r[k], pupil_radius=0.2 * r[k])
-            for k in range(2)]

@@ -1,8 +1,10 @@
 """Time integration of the face: explicit and implicit Euler, rollouts, equilibrium, guards.
 
-Integrators are small immutable objects with ``step(model, state, controls) -> state`` so that
-configs pick them by name (:data:`INTEGRATORS`). ``simulate`` and ``equilibrium`` are the jitted
-user-facing entry points (and ``stable_time_step``'s power iteration, on the host side).
+Integrators are small immutable objects with ``step(model, state, controls) -> state``; a
+config names one (:data:`facejax.config.choices.INTEGRATORS`) and
+:func:`facejax.face.simulation.make_integrator` maps the name to the object, once, outside jit.
+``simulate`` and ``equilibrium`` are the jitted user-facing entry points (and
+``stable_time_step``'s power iteration, on the host side).
 
 Implicit solves are Newton–Krylov: Newton iterations whose linear systems (with the Hessian of
 an energy, symmetric positive definite near a stable state) are solved by conjugate gradients,
@@ -152,7 +154,6 @@ def step_dissipation(model: FaceModel, state: FaceState, controls: Controls,
 
 # The names configs choose from (facejax.face.simulation.make_integrator builds each; "reduced" is
 # facejax.face.reduced_dynamics.ReducedImplicitEuler).
-INTEGRATORS = ("explicit", "implicit", "reduced")
 
 
 def _minimise(energy, x0, mass_weight, stiffness_weight, args, opts, coarse=None,
@@ -311,6 +312,13 @@ class EquilibriumSolver(eqx.Module):
     cg_rtol: float = 1e-5
     cg_max_steps: int = 500
     hessian: str = "assembled"  # assembled (once per Newton step) | autodiff (HVP per CG step)
+
+    @classmethod
+    def from_config(cls, integrator) -> EquilibriumSolver:
+        """From the ``[integrator]`` section's ``equilibrium_*`` keys and ``hessian``."""
+        return cls(newton_steps=integrator.equilibrium_newton_steps,
+                   tol=integrator.equilibrium_tol, cg_rtol=integrator.equilibrium_cg_rtol,
+                   cg_max_steps=integrator.equilibrium_cg_max_steps, hessian=integrator.hessian)
 
 
 DEFAULT_EQUILIBRIUM = EquilibriumSolver()

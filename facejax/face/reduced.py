@@ -39,6 +39,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from facejax.atomic import load_or_build
+from facejax.face.controls import CONTROL_NAMES, JAW_OPEN_MAX, face_controls
+from facejax.face.expressions import BASIC_EXPRESSIONS, au_controls, expression_controls
 from facejax.face.integrate import EquilibriumSolver, backtrack, equilibrium
 from facejax.face.model import (
     Controls,
@@ -275,8 +278,6 @@ def control_coupling(model: FaceModel, rb: ReducedBasis, controls: Controls,
 def coupling_columns(model: FaceModel) -> np.ndarray:
     """(nmuscle + 3,) the :data:`facejax.face.controls.CONTROL_NAMES` index of each column of
     :func:`control_coupling`."""
-    from facejax.face.controls import CONTROL_NAMES
-
     kin = [CONTROL_NAMES.index(n) for n in ("jaw_open", "eyelid_close_l", "eyelid_close_r")]
     return np.array(list(range(model.muscles.nmuscle)) + kin)
 
@@ -304,9 +305,6 @@ MOUTH_AUS = ("AU10", "AU12", "AU13", "AU14", "AU15", "AU16", "AU17", "AU20", "AU
 
 def _snapshot_controls(model: FaceModel) -> np.ndarray:
     """(nsnap, ncontrol) control vectors whose full equilibria span the basis."""
-    from facejax.face.controls import CONTROL_NAMES, JAW_OPEN_MAX
-    from facejax.face.expressions import BASIC_EXPRESSIONS, au_controls, expression_controls
-
     n = len(CONTROL_NAMES)
     muscles = [i for i, name in enumerate(CONTROL_NAMES) if i < model.muscles.nmuscle]
     rows = []
@@ -362,8 +360,6 @@ def build_basis(model: FaceModel, max_rank: int = 160, rtol: float = 2e-4,
     with the 116 the tolerance kept of the snapshots without the mouth's pairs, and noise-free
     fits of AU17 with the jaw open came back at 0.026 RMSE instead of 0.015 (0.008 with the
     pairs)."""
-    from facejax.face.controls import face_controls
-
     dtype = model.rest.dtype
     # 60 Newton steps: with 16, the jaw's snapshots at 0.3 and 0.5 rad stopped 1.0 and 0.58 N
     # short (largest nodal force) and 0.96 and 2.29 mm from their equilibria on level 0; 60
@@ -442,8 +438,6 @@ def cache_dir() -> Path:
 def load_or_build_basis(model: FaceModel, on_snapshot=None, cache: bool = True) -> ReducedBasis:
     """:func:`build_basis`, cached on disk by :func:`model_key` (written atomically; one build
     at a time per face, :func:`facejax.atomic.load_or_build`)."""
-    from facejax.atomic import load_or_build
-
     if not cache:
         return build_basis(model, on_snapshot=on_snapshot)
     dtype = model.rest.dtype
@@ -466,8 +460,6 @@ def subspace_error(model: FaceModel, rb: ReducedBasis, controls: np.ndarray,
                    vertices: np.ndarray) -> np.ndarray:
     """(n,) m: the largest distance between reduced and full equilibria over ``vertices`` for
     each control vector of ``controls`` (n, ncontrol)."""
-    from facejax.face.controls import face_controls
-
     out = []
     for u in controls:
         c = face_controls(model, jnp.asarray(u, model.rest.dtype))

@@ -39,6 +39,7 @@ external push) are projected away; :func:`facejax.face.reduced.subspace_error` m
 
 from __future__ import annotations
 
+import hashlib
 from functools import partial
 from typing import ClassVar
 
@@ -47,7 +48,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from facejax.face.controls import NCONTROL, face_controls
+from facejax.atomic import load_or_build
+from facejax.face.controls import NCONTROL, control_bounds, face_controls
 from facejax.face.integrate import _MAX_HALVINGS, Integrator, step_dissipation
 from facejax.face.model import (
     Controls,
@@ -58,7 +60,18 @@ from facejax.face.model import (
     kinematic_pose,
     potential_energy,
 )
-from facejax.face.reduced import ReducedBasis, carry, coupling_columns, snapshot_count, uncarry
+from facejax.face.reduced import (
+    ReducedBasis,
+    ReducedSolver,
+    cache_dir,
+    carry,
+    coupling_columns,
+    model_key,
+    reduced_hessian,
+    snapshot_count,
+    solve_reduced,
+    uncarry,
+)
 
 
 class ReducedImplicitEuler(Integrator):
@@ -260,8 +273,6 @@ def _solve_step_jvp(opts, primals, tangents):
 def _control_range(model: FaceModel) -> np.ndarray:
     """(nmuscle + 3,) the upper bound of each control of :func:`control_stiffness`, in the
     order of :func:`facejax.face.reduced.coupling_columns` (the muscles, then jaw and lids)."""
-    from facejax.face.controls import control_bounds
-
     return control_bounds()[1][coupling_columns(model)]
 
 
@@ -276,8 +287,6 @@ def control_stiffness(model: FaceModel, rb: ReducedBasis, on_control=None) -> np
     alone (the muscles, ``jaw_open``, ``eyelid_close_l``/``_r``) at half and full range, less
     the neutral one (host side; two reduced solves and Hessians per control, ~1 s each on
     level 1). ``on_control()`` ticks progress once per control."""
-    from facejax.face.reduced import ReducedSolver, reduced_hessian, solve_reduced
-
     dtype = rb.origin.dtype
     hess = eqx.filter_jit(reduced_hessian)
     solve = eqx.filter_jit(solve_reduced)
@@ -340,11 +349,6 @@ def load_or_build_control_stiffness(model: FaceModel, rb: ReducedBasis, on_contr
                                     cache: bool = True) -> np.ndarray:
     """:func:`control_stiffness`, cached on disk beside the basis (by the model's key, the
     basis and :data:`STIFFNESS_VERSION`; written atomically, one build at a time)."""
-    import hashlib
-
-    from facejax.atomic import load_or_build
-    from facejax.face.reduced import cache_dir, model_key
-
     if not cache:
         return control_stiffness(model, rb, on_control)
     h = hashlib.sha256(f"control-stiffness-v{STIFFNESS_VERSION}".encode())

@@ -22,7 +22,7 @@ import numpy as np
 
 from facejax.errors import FacejaxError
 from facejax.face.controls import face_controls, face_controls_sequence
-from facejax.face.expressions import Timeline
+from facejax.face.expressions import Timeline, expression_timeline
 from facejax.face.integrate import (
     EquilibriumSolver,
     ExplicitEuler,
@@ -32,6 +32,8 @@ from facejax.face.integrate import (
     stable_time_step,
 )
 from facejax.face.model import Controls, FaceModel, FaceState, skin_positions
+from facejax.face.reduced import load_or_build_basis
+from facejax.face.reduced_dynamics import load_or_build_control_stiffness, reduced_integrator
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +47,14 @@ class Clip:
     activation: np.ndarray
     skin: np.ndarray
     final: FaceState
+
+
+def divergence_error(err: Exception) -> FacejaxError:
+    """The one-line error of a failed rollout (a non-finite state, or another solver error)."""
+    first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    if "diverged" in str(err):
+        return FacejaxError("simulation diverged (non-finite positions); try a higher --fps")
+    return FacejaxError(f"simulation failed: {first}")
 
 
 def neutral_state(model: FaceModel, solver: EquilibriumSolver | None = None) -> FaceState:
@@ -66,12 +76,6 @@ def make_integrator(model: FaceModel, name: str, fps: float, substeps: int = 1,
     Newton iterations per step."""
     frame_dt = 1.0 / fps
     if name == "reduced":
-        from facejax.face.reduced import load_or_build_basis
-        from facejax.face.reduced_dynamics import (
-            load_or_build_control_stiffness,
-            reduced_integrator,
-        )
-
         rb = load_or_build_basis(model, on_snapshot=on_progress)
         stiffness = load_or_build_control_stiffness(model, rb, on_control=on_progress)
         return reduced_integrator(model, rb, frame_dt / substeps, stiffness,
@@ -89,6 +93,16 @@ def make_integrator(model: FaceModel, name: str, fps: float, substeps: int = 1,
         f"integrator: expected 'implicit', 'reduced' or 'explicit', got {name!r}")
 
 
+def integrator_from_config(integrator, model: FaceModel, fps: float, on_progress=None):
+    """:func:`make_integrator` of the ``[integrator]`` section (kind, substeps, the implicit
+    Newton/CG options, ``reduced_iterations``) for frames at ``fps`` of ``model``."""
+    i = integrator
+    return make_integrator(model, i.kind, fps, i.substeps, newton_steps=i.newton_steps,
+                           tol=i.tol, cg_rtol=i.cg_rtol, cg_max_steps=i.cg_max_steps,
+                           hessian=i.hessian, reduced_iterations=i.reduced_iterations,
+                           on_progress=on_progress)
+
+
 def chunk_length(nframe: int, chunks: int = 15, minimum: int = 1) -> int:
     """Frames per chunk: the largest divisor of ``nframe`` at most ``nframe / chunks``
     (equal chunks, one compile). With a ``minimum`` above 1, at least ``minimum`` frames (or
@@ -99,17 +113,23 @@ def chunk_length(nframe: int, chunks: int = 15, minimum: int = 1) -> int:
     return target if minimum > 1 and 2 * best < target else best
 
 
-def rollout_timeline(model: FaceModel, timeline: Timeline, fps: float,
+def rollout_timeline(model: FaceModel, timeline: Timeline | str, fps: float | None = None,
                      duration: float | None = None, integrator: str | tuple = "implicit",
                      start: FaceState | None = None,
                      on_chunk: Callable[[int], None] | None = None) -> Clip:
     """Simulate ``timeline`` at ``fps`` frames per second for ``duration`` s.
 
-    Frame 0 is the start state (default :func:`neutral_state`) at t = 0; frame k is the state at
-    t = k / fps after the integrator has run the frame interval with the controls sampled at its
-    end. ``integrator``: "implicit" or "explicit" with :func:`make_integrator`'s defaults, or
-    its ``(integrator, substeps)``. ``on_chunk(n)`` is called after every chunk of ``n`` frames.
+    ``timeline``: a :class:`~facejax.face.expressions.Timeline`, or the name of a preset
+    expression (its onset over 0.4 s, then held). ``fps`` and ``duration`` default to the
+    timeline's (else 30 frames per second and 1 s). Frame 0 is the start state (default
+    :func:`neutral_state`) at t = 0; frame k is the state at t = k / fps after the integrator
+    has run the frame interval with the controls sampled at its end. ``integrator``:
+    "implicit" or "explicit" with :func:`make_integrator`'s defaults, or its
+    ``(integrator, substeps)``. ``on_chunk(n)`` is called after every chunk of ``n`` frames.
     """
+    if isinstance(timeline, str):
+        timeline = expression_timeline(timeline, 1.0, duration or 1.0)
+    fps = fps or timeline.fps or 30.0
     times = timeline.frame_times(fps, duration)
     nframe = len(times) - 1
     if nframe < 1:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -42,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from facejax.config.choices import FIT_SOLVERS
 from facejax.errors import FacejaxError
 from facejax.fit.observe import (
     FIT_CONTROLS,
@@ -61,8 +63,6 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     import jaxopt
 
-SOLVERS = ("box_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs", "lbfgsb",
-           "projected_gradient")
 TRANSLATION_SCALE = 100.0  # the solvers see translations in cm: comparable to rotations in rad
 SPARSITY_EPS = 0.02
 
@@ -74,11 +74,149 @@ def symmetric_pairs() -> np.ndarray:
                      if n.endswith("_l") and n[:-2] + "_r" in idx], dtype=np.int64)
 
 
+# ----------------------------------------------------------------------------- solvers
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameSolver:
+    """A per-frame solver: ``solve`` minimises the frame's cost from ``u0`` (NFIT,) and the
+    pose parameters ``p0`` (6,) within the bounds ``lo``, ``hi`` (hashable: static under
+    jit). ``own_newton_matrix``: it assembles the reduced Newton matrix at every step itself
+    (the others are handed the tangent stiffness at each frame's warm start)."""
+
+    name: ClassVar[str] = ""
+    own_newton_matrix: ClassVar[bool] = False
+
+    def solve(self, obs: Observer, s: FitSettings, d: FrameData, u0, p0, lo,
+              hi) -> FrameResult:
+        raise NotImplementedError
+
+    def __str__(self) -> str:
+        return self.name
+
+
+@dataclasses.dataclass(frozen=True)
+class BoxGaussNewton(FrameSolver):
+    """Gauss–Newton on the exact Jacobian, each step a box-constrained QP (the default)."""
+
+    name: ClassVar[str] = "box_gauss_newton"
+    own_newton_matrix: ClassVar[bool] = True
+
+    def solve(self, obs, s, d, u0, p0, lo, hi):
+        gn = _box_gauss_newton(obs, s, d, jnp.clip(u0, lo, hi), p0, lo, hi)
+        g = 2.0 * gn.jac.T @ gn.residual
+        kkt = optimality(gn.u, g[:NFIT], g[NFIT:], lo, hi)
+        return FrameResult(u=gn.u, pose=_pose_of(s, gn.p, d), q=gn.q, steps=gn.steps,
+                           converged=gn.small | (kkt <= s.kkt_tol), cost=gn.cost,
+                           optimality=kkt, hinv=gn.hinv, dq_du=gn.dq_du)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Sigmoid(FrameSolver):
+    """Optimistix on the controls reparameterised ``u = lo + (hi − lo) σ(z)`` (the bounds)."""
+
+    def run(self, fn, y0, s):
+        raise NotImplementedError
+
+    def solve(self, obs, s, d, u0, p0, lo, hi):
+        def unpack(y):
+            z, p = y
+            return _to_u(z, lo, hi), _pose_of(s, p, d)
+
+        def fn(y, _):
+            return residual_vector(obs, s, *unpack(y), d)
+
+        # Optimistix's damping is in the default float type: work in it (float64 under x64).
+        work = jnp.asarray(0.0).dtype
+        y0 = (_to_z(u0, lo, hi).astype(work), p0.astype(work))
+        sol = self.run(fn, y0, s)
+        u, pose = (a.astype(u0.dtype) for a in unpack(sol.value))
+        return _finish(obs, s, d, u, pose, sol.stats["num_steps"],
+                       sol.result == optx.RESULTS.successful, lo, hi)
+
+
+@dataclasses.dataclass(frozen=True)
+class LevenbergMarquardt(_Sigmoid):
+    name: ClassVar[str] = "levenberg_marquardt"
+
+    def run(self, fn, y0, s):
+        return optx.least_squares(fn, optx.LevenbergMarquardt(rtol=s.tol, atol=s.tol), y0,
+                                  max_steps=s.max_steps, throw=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussNewton(_Sigmoid):
+    name: ClassVar[str] = "gauss_newton"
+
+    def run(self, fn, y0, s):
+        return optx.least_squares(fn, optx.GaussNewton(rtol=s.tol, atol=s.tol), y0,
+                                  max_steps=s.max_steps, throw=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class BFGS(_Sigmoid):
+    name: ClassVar[str] = "bfgs"
+
+    def run(self, fn, y0, s):
+        return optx.minimise(lambda y, a: jnp.sum(fn(y, a) ** 2),
+                             optx.BFGS(rtol=s.tol, atol=s.tol), y0, max_steps=s.max_steps,
+                             throw=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class _JaxoptBox(FrameSolver):
+    """jaxopt with native box bounds on the controls (the pose unbounded)."""
+
+    def run(self, cost, y0, bounds, s):
+        raise NotImplementedError
+
+    def solve(self, obs, s, d, u0, p0, lo, hi):
+        def cost(y):
+            u, p = y
+            return jnp.sum(residual_vector(obs, s, u, _pose_of(s, p, d), d) ** 2)
+
+        inf = jnp.full(6, jnp.inf, u0.dtype)
+        res = self.run(cost, (jnp.clip(u0, lo, hi), p0), ((lo, -inf), (hi, inf)), s)
+        u, p = res.params
+        return _finish(obs, s, d, u, _pose_of(s, p, d), res.state.iter_num,
+                       res.state.error <= s.tol, lo, hi)
+
+
+@dataclasses.dataclass(frozen=True)
+class LBFGSB(_JaxoptBox):
+    name: ClassVar[str] = "lbfgsb"
+
+    def run(self, cost, y0, bounds, s):
+        return jaxopt.LBFGSB(fun=cost, maxiter=s.max_steps, tol=s.tol).run(y0, bounds=bounds)
+
+
+@dataclasses.dataclass(frozen=True)
+class ProjectedGradient(_JaxoptBox):
+    name: ClassVar[str] = "projected_gradient"
+
+    def run(self, cost, y0, bounds, s):
+        return jaxopt.ProjectedGradient(
+            fun=cost, projection=jaxopt.projection.projection_box, maxiter=s.max_steps,
+            tol=s.tol).run(y0, hyperparams_proj=bounds)
+
+
+SOLVERS: dict[str, type[FrameSolver]] = {
+    c.name: c for c in (BoxGaussNewton, LevenbergMarquardt, GaussNewton, BFGS, LBFGSB,
+                        ProjectedGradient)}
+if tuple(SOLVERS) != FIT_SOLVERS:  # the schema's names are the registry's
+    raise ImportError(f"facejax.fit.frame.SOLVERS {tuple(SOLVERS)} differ from "
+                      f"facejax.config.choices.FIT_SOLVERS {FIT_SOLVERS}")
+
+
+# ----------------------------------------------------------------------------- settings
+
+
 @dataclasses.dataclass(frozen=True)
 class FitSettings:
-    """The fit's options (``[fit]`` of the config); hashable, so jit treats it as static."""
+    """The fit's options (``[fit]`` of the config); hashable, so jit treats it as static.
+    ``solver`` is a :class:`FrameSolver`, or its name (mapped to the object here)."""
 
-    solver: str = "box_gauss_newton"
+    solver: FrameSolver = BoxGaussNewton()
     max_steps: int = 8
     sequence_steps: int = 8
     tol: float = 1e-5
@@ -99,17 +237,27 @@ class FitSettings:
     robust_px: float = 1.0
 
     def __post_init__(self):
-        if self.solver not in SOLVERS:
-            raise FacejaxError(f"fit.solver: expected one of {', '.join(SOLVERS)}, got "
-                               f"{self.solver!r}")
+        if isinstance(self.solver, str):
+            if self.solver not in SOLVERS:
+                raise FacejaxError(f"fit.solver: expected one of {', '.join(SOLVERS)}, got "
+                                   f"{self.solver!r}")
+            object.__setattr__(self, "solver", SOLVERS[self.solver]())
+        elif not isinstance(self.solver, FrameSolver):
+            raise FacejaxError(f"fit.solver: expected a FrameSolver or one of "
+                               f"{', '.join(SOLVERS)}, got {self.solver!r}")
         if self.pose not in ("joint", "given"):
             raise FacejaxError(f"fit.pose: expected 'joint' or 'given', got {self.pose!r}")
 
-    @staticmethod
-    def from_config(fit) -> FitSettings:
-        """From a :class:`facejax.config.FitConfig` section."""
-        names = {f.name for f in dataclasses.fields(FitSettings)}
-        return FitSettings(**{k: getattr(fit, k) for k in names if hasattr(fit, k)})
+    @classmethod
+    def from_config(cls, fit) -> FitSettings:
+        """From the ``[fit]`` section (:class:`facejax.config.FitConfig`): the same keys."""
+        return cls(**{f.name: getattr(fit, f.name) for f in dataclasses.fields(cls)})
+
+    def to_json(self) -> dict:
+        """The settings as plain data (the solver by its name)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["solver"] = self.solver.name
+        return d
 
 
 class FrameData(eqx.Module):
@@ -232,56 +380,12 @@ def fit_frame(obs: Observer, s: FitSettings, d: FrameData, u0: jax.Array,
               pose0: jax.Array) -> FrameResult:
     """Fit one frame from ``u0`` (NFIT,) and ``pose0`` (6,); the jitted unit of the fit."""
     lo, hi = (jnp.asarray(b, u0.dtype) for b in fit_bounds())
-    p0 = _pose_param(pose0)
+    return s.solver.solve(obs, s, d, u0, _pose_param(pose0), lo, hi)
 
-    if s.solver in ("levenberg_marquardt", "gauss_newton", "bfgs"):
-        def unpack(y):
-            z, p = y
-            return _to_u(z, lo, hi), _pose_of(s, p, d)
 
-        def fn(y, _):
-            return residual_vector(obs, s, *unpack(y), d)
-
-        # Optimistix's damping is in the default float type: work in it (float64 under x64).
-        work = jnp.asarray(0.0).dtype
-        y0 = (_to_z(u0, lo, hi).astype(work), p0.astype(work))
-        if s.solver == "bfgs":
-            sol = optx.minimise(lambda y, a: jnp.sum(fn(y, a) ** 2),
-                                optx.BFGS(rtol=s.tol, atol=s.tol), y0,
-                                max_steps=s.max_steps, throw=False)
-        else:
-            cls = (optx.LevenbergMarquardt if s.solver == "levenberg_marquardt"
-                   else optx.GaussNewton)
-            sol = optx.least_squares(fn, cls(rtol=s.tol, atol=s.tol), y0,
-                                     max_steps=s.max_steps, throw=False)
-        u, pose = (a.astype(u0.dtype) for a in unpack(sol.value))
-        steps = sol.stats["num_steps"]
-        converged = sol.result == optx.RESULTS.successful
-    elif s.solver == "box_gauss_newton":
-        gn = _box_gauss_newton(obs, s, d, jnp.clip(u0, lo, hi), p0, lo, hi)
-        g = 2.0 * gn.jac.T @ gn.residual
-        kkt = optimality(gn.u, g[:NFIT], g[NFIT:], lo, hi)
-        return FrameResult(u=gn.u, pose=_pose_of(s, gn.p, d), q=gn.q, steps=gn.steps,
-                           converged=gn.small | (kkt <= s.kkt_tol), cost=gn.cost,
-                           optimality=kkt, hinv=gn.hinv, dq_du=gn.dq_du)
-    else:
-        def cost(y):
-            u, p = y
-            return jnp.sum(residual_vector(obs, s, u, _pose_of(s, p, d), d) ** 2)
-
-        inf = jnp.full(6, jnp.inf, u0.dtype)
-        bounds = ((lo, -inf), (hi, inf))
-        y0 = (jnp.clip(u0, lo, hi), p0)
-        if s.solver == "lbfgsb":
-            res = jaxopt.LBFGSB(fun=cost, maxiter=s.max_steps, tol=s.tol).run(y0, bounds=bounds)
-        else:
-            res = jaxopt.ProjectedGradient(
-                fun=cost, projection=jaxopt.projection.projection_box, maxiter=s.max_steps,
-                tol=s.tol).run(y0, hyperparams_proj=bounds)
-        u, p = res.params
-        pose = _pose_of(s, p, d)
-        steps = res.state.iter_num
-        converged = res.state.error <= s.tol
+def _finish(obs, s: FitSettings, d: FrameData, u, pose, steps, converged, lo, hi):
+    """The :class:`FrameResult` of a generic solver's answer: the equilibrium there, its cost
+    and optimality (converged also when the projected gradient is within ``kkt_tol``)."""
     _, q = observe(obs, u, pose, d.q0)
     p_fit = _pose_param(pose)
     c, (gu, gp) = jax.value_and_grad(
@@ -493,7 +597,7 @@ def fit_frames(obs: Observer, uv: np.ndarray, confidence: np.ndarray, pose0: np.
     compile_s = 0.0
     # Box Gauss–Newton assembles its own Newton matrix at every step; the other solvers get
     # the tangent stiffness at each frame's warm start.
-    refresh = settings.solver != "box_gauss_newton" and settings.warm_start
+    refresh = not settings.solver.own_newton_matrix and settings.warm_start
     if refresh and nframe > B:  # compile the per-frame refresh outside the timed frames
         t = time.perf_counter()
         jax.block_until_ready(linearized_at(obs, jnp.zeros(NFIT, dtype),

@@ -11,12 +11,13 @@ differs from the features'.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
 
 from facejax.errors import FacejaxError
+from facejax.jsonfile import read_json
+from facejax.render.camera import camera_from_json
 from facejax.vision import tracks_io as io
 
 MIN_CONFIDENCE = 0.2  # below this a point does not enter the fit
@@ -42,10 +43,7 @@ class Features:
 
 
 def _json(path: Path) -> dict:
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise FacejaxError(f"{path}: cannot read JSON ({err})") from None
+    d = read_json(path)
     if not isinstance(d, dict):
         raise FacejaxError(f"{path}: expected a JSON object")
     return d
@@ -75,7 +73,10 @@ def read_clip_features(folder: Path) -> Features:
 
 def read_features(path, face=None) -> Features:
     """Features from a ``facejax track`` folder, its ``features.csv``, a track file, or a
-    ``facejax synth`` clip folder (its noise-free ground truth, :func:`read_clip_features`)."""
+    ``facejax synth`` clip folder (its noise-free ground truth, :func:`read_clip_features`).
+
+    A bare table (no ``features.json`` beside it) holds iBUG-68 ids, placed on ``face`` (a
+    :class:`~facejax.mesh.facemesh.FaceMesh`); its image is taken to span its points."""
     p = Path(path)
     if not p.exists():
         raise FacejaxError(f"{p}: no such features folder or file")
@@ -116,7 +117,8 @@ def read_features(path, face=None) -> Features:
             raise FacejaxError(f"{csv}: points beyond the iBUG-68 ids need a features.json "
                                "beside it that maps ids to mesh vertices (landmark_vertices)")
         if face is None:
-            raise FacejaxError(f"{csv}: no features.json: give the face (--level or --mesh)")
+            raise FacejaxError(f"{csv}: no features.json beside it, so its iBUG-68 points need "
+                               "the face they are on: give --level or --mesh")
         vertices = np.asarray(face.ibug68, np.int64)[keys]
     uv, conf = table.uv, np.where(table.confidence >= MIN_CONFIDENCE, table.confidence, 0.0)
     if np.any(~np.isfinite(uv) & (conf[..., None] > 0)):
@@ -135,11 +137,12 @@ def read_features(path, face=None) -> Features:
         raise FacejaxError(f"{pose_path}: {len(pose)} frames, but {csv} has {len(uv)}")
     camera = None
     if "camera" in meta:
-        from facejax.render.camera import camera_from_json
-
         camera = camera_from_json(meta["camera"], where=f"{meta_path}:camera")
     width = int(meta.get("width", camera.size[0] if camera is not None else 0))
     height = int(meta.get("height", camera.size[1] if camera is not None else 0))
+    if not (width and height):  # a bare table: an image that holds its points
+        seen = uv[conf > 0]
+        width, height = (int(np.ceil(v)) + 1 for v in seen.max(0)) if len(seen) else (640, 480)
     clip = meta.get("clip")
     clip_folder = Path(clip).parent if clip else None
     video = Path(meta["video"]) if meta.get("video") else None

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from facejax.errors import FacejaxError
 from facejax.face.controls import CONTROL_NAMES, control_bounds, face_controls
 from facejax.face.model import FaceModel, skin_positions
 from facejax.face.reduced import (
@@ -33,6 +34,7 @@ from facejax.face.reduced import (
     solve_reduced,
     tangent_stiffness_inv,
 )
+from facejax.fit.stencil import window_stencil
 from facejax.render.camera import Camera, posed_camera, project
 
 FIT_CONTROLS = tuple(n for n in CONTROL_NAMES if not n.startswith("gaze_"))
@@ -72,6 +74,22 @@ class Observer(eqx.Module):
     @property
     def npoint(self) -> int:
         return self.vertices.shape[0]
+
+
+def make_observer(model: FaceModel, basis: ReducedBasis, camera: Camera, vertices,
+                  face_nvert: int | None = None) -> Observer:
+    """The one observer builder: ``model`` and its reduced ``basis`` seen through ``camera``
+    (cast to the model's precision: one dtype in the fit) at the mesh ``vertices`` (n,) of the
+    feature points. A vertex beyond the face (features tracked on another face) is a one-line
+    error."""
+    verts = np.asarray(vertices)
+    nvert = model.nvert if face_nvert is None else face_nvert
+    if verts.size and (verts.max() >= nvert or verts.min() < 0):
+        raise FacejaxError(f"feature vertex {int(verts.max())} is beyond this face's {nvert} "
+                           "vertices (features tracked on another face?)")
+    dtype = model.rest.dtype
+    camera = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), camera)
+    return Observer(model, basis, camera, jnp.asarray(verts))
 
 
 def equilibrium_q(obs: Observer, u: jax.Array, q0: jax.Array | None = None) -> jax.Array:
@@ -125,8 +143,6 @@ def with_window(obs: Observer, faces, pose0, sigma_px: float) -> Observer:
     """``obs`` whose features are window averages (:func:`facejax.fit.stencil.window_stencil`)
     of a tracker with window weight ``sigma_px`` (px), laid out on the neutral face seen at
     head pose ``pose0`` (6,) (the first frame's)."""
-    from facejax.fit.stencil import window_stencil
-
     nv = obs.model.nvert
     neutral = np.asarray(obs.basis.origin, np.float64)[:nv]
     cam = posed_camera(obs.camera, jnp.asarray(pose0[:3], obs.basis.origin.dtype),

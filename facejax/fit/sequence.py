@@ -35,6 +35,7 @@ import warnings
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import jaxopt
 import numpy as np
 
 from facejax.face.controls import face_controls
@@ -197,7 +198,6 @@ def _box_qp(h, g, lo, hi):
     """argmin ½ dᵀ h d + gᵀ d (the Gauss–Newton model of the cost, halved) within lo ≤ d ≤ hi."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        import jaxopt
 
     qp = jaxopt.BoxCDQP(maxiter=500, tol=1e-10)
     return qp.run(jnp.zeros_like(g), params_obj=(h, g), params_ineq=(lo, hi)).params

@@ -22,6 +22,10 @@ Host-side numpy: built once per fit from the neutral face and the first frame's 
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse.csgraph import dijkstra
+
+from facejax.mesh.graph import mesh_graph
+from facejax.mesh.landmarks import boundary_edges
 
 # Barycentric samples per triangle: a 7-point grid per edge (28 samples).
 _GRID = np.linspace(0.0, 1.0, 7)
@@ -55,11 +59,6 @@ def window_stencil(skin, faces, vertices, pixels,
       ``x`` is ``Σ_k weight[i, k] x[index[i, k]] + offset[i]``; the weights sum to 1 and the
       offset puts the point on its vertex at ``skin``.
     """
-    from scipy.sparse.csgraph import dijkstra
-
-    from facejax.mesh.landmarks import boundary_edges
-    from facejax.vision.track import mesh_graph
-
     skin = np.asarray(skin, np.float64)
     faces = np.asarray(faces, np.int64)
     vertices = np.asarray(vertices, np.int64)

@@ -36,6 +36,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.stats import truncnorm
 
 from facejax.fit.frame import FitSettings, prior_residual
 from facejax.fit.observe import (
@@ -126,8 +127,6 @@ def bounded_std(mean, std, lo, hi) -> np.ndarray:
     """The standard deviation of N(``mean``, ``std``²) restricted to [``lo``, ``hi``]
     (elementwise): ``std`` well inside, 0.60 ``std`` at a bound, (hi − lo)/√12 when ``std`` is
     much wider than the box."""
-    from scipy.stats import truncnorm
-
     mean, lo, hi = (np.asarray(a, np.float64) for a in (mean, lo, hi))
     # Past 100 box widths the restricted spread is the uniform's to 1e-5, and truncnorm
     # loses its precision.

@@ -6,6 +6,7 @@ import dataclasses
 import functools
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 BONE_NORMAL_SIGMA = 0.009  # m, smoothing radius of the skin-to-bone directions
 
@@ -81,8 +82,6 @@ class FaceMesh:
         unfolded where the skin curves more tightly than the tissue is thick (nose tip, lips).
         On fine meshes every k-th face stands in for its neighbours (a few thousand sources).
         """
-        from scipy.spatial import cKDTree
-
         v, f = self.vertices, self.faces
         fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # 2 * area * normal
         stride = max(1, len(f) // 4000)

@@ -16,6 +16,7 @@ import functools
 
 import numpy as np
 
+from facejax.config.choices import DEFAULT_LEVEL
 from facejax.mesh import layout as L
 from facejax.mesh.facemesh import FaceMesh
 from facejax.mesh.meshing import Domain, mesh_domain, offset_layer
@@ -23,7 +24,6 @@ from facejax.mesh.skull import annotate_face
 from facejax.mesh.subdivide import refine_rims, subdivide_topology
 from facejax.mesh.texture import frontal_uv, skin_texture
 
-DEFAULT_LEVEL = 1
 MESH_SEED = 7
 
 

@@ -17,16 +17,30 @@ renumbered with them, so the returned FaceMesh's indices may differ from the fil
 
 from __future__ import annotations
 
-import json
+import logging
 from pathlib import Path
 
 import numpy as np
+import PIL.Image
+import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from trimesh.exchange.obj import export_obj
 
 from facejax.atomic import atomic_path, write_json
 from facejax.errors import FacejaxError
+from facejax.jsonfile import parse_json
 from facejax.mesh.facemesh import FaceMesh
-from facejax.mesh.landmarks import NUM_IBUG, canonical_name, ibug_name, missing_required
+from facejax.mesh.landmarks import (
+    NUM_IBUG,
+    canonical_name,
+    ibug_name,
+    missing_required,
+    resolve_landmarks,
+)
 from facejax.mesh.skull import annotate_face
+
+log = logging.getLogger("facejax")
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -35,8 +49,6 @@ FACE_HEIGHT_RANGE = (0.05, 0.30)
 
 
 def _load_trimesh(path: Path):
-    import trimesh
-
     if not path.exists():
         raise FacejaxError(f"mesh file {path} does not exist")
     if not path.is_file():
@@ -143,11 +155,10 @@ def load_landmarks(path, nvert: int | None = None) -> dict[str, int]:
     if not path.is_file():
         raise FacejaxError(f"landmark file {path} does not exist")
     try:
-        data = json.loads(path.read_text())
+        text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
         raise FacejaxError(f"cannot read landmark file {path}: {e}") from None
-    except json.JSONDecodeError as e:
-        raise FacejaxError(f"landmark file {path} is not valid JSON: {e}") from None
+    data = parse_json(text, f"landmark file {path}")
     if isinstance(data, list):
         if len(data) != NUM_IBUG:
             raise FacejaxError(
@@ -188,8 +199,6 @@ def load_landmarks(path, nvert: int | None = None) -> dict[str, int]:
 
 def _units_scale(vertices: np.ndarray, lm: dict[str, int], units: str | None, where: str):
     """Metres per file unit, from ``units`` or checked against the face height."""
-    from facejax.mesh.landmarks import resolve_landmarks
-
     res = resolve_landmarks(lm)
     h = float(np.linalg.norm(vertices[res["nasion"]] - vertices[res["gnathion"]]))
     lo, hi = FACE_HEIGHT_RANGE
@@ -234,6 +243,42 @@ def _drop_unreferenced(v, f, uv, lm, landmarks_path):
     return v[used], new[f], uv, {k: int(new[i]) for k, i in lm.items()}
 
 
+def _drop_far_pieces(v, f, lm, where: str):
+    """Drop the connected pieces of the surface that lie away from the face (the piece holding
+    the nasion, else the largest): a stray sphere or a second object in the file would otherwise
+    get tissue and muscles. Pieces overlapping the face's bounding box (eyeballs, teeth) stay.
+    The faces no longer used leave their vertices to :func:`_drop_unreferenced`."""
+    n = len(v)
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    npiece, label = connected_components(graph, directed=False)
+    if npiece == 1:
+        return f
+    face_label = label[f[:, 0]]
+    sizes = np.bincount(face_label, minlength=npiece)
+    main = label[lm["nasion"]] if "nasion" in lm else int(np.argmax(sizes))
+    core = v[np.unique(f[face_label == main])]
+    lo, hi = core.min(0), core.max(0)
+    margin = 0.1 * np.linalg.norm(hi - lo)
+    far = []
+    for k in range(npiece):
+        if k == main or sizes[k] == 0:
+            continue
+        pv = v[np.unique(f[face_label == k])]
+        if np.any(pv.max(0) < lo - margin) or np.any(pv.min(0) > hi + margin):
+            far.append(k)
+    if not far:
+        return f
+    dropped = np.isin(label, far)
+    on = [name for name, i in lm.items() if dropped[i]]
+    if on:
+        raise FacejaxError(f"{where}: landmark '{on[0]}' lies on a piece of the mesh apart from "
+                           "the face; expected every landmark on the face")
+    log.warning("%s: dropped %d piece(s) of the mesh lying apart from the face (%d vertices)",
+                where, len(far), int(dropped.sum()))
+    return f[~np.isin(face_label, far)]
+
+
 def load_face(mesh_path, landmarks_path, units: str | None = None) -> FaceMesh:
     """Load a face mesh and its landmark file into an annotated :class:`FaceMesh`.
 
@@ -266,6 +311,7 @@ def load_face(mesh_path, landmarks_path, units: str | None = None) -> FaceMesh:
         uv = uv[keep] if uv is not None else None
         if not stl:
             lm = {k: int(remap[i]) for k, i in lm.items()}
+    f = _drop_far_pieces(v, f, lm, where)
     check_surface(v, f, where)
     v, f, uv, lm = _drop_unreferenced(v, f, uv, lm, landmarks_path)
     scale = _units_scale(v, lm, units, where)
@@ -279,10 +325,6 @@ def save_mesh(vertices: np.ndarray, faces: np.ndarray, path, uv: np.ndarray | No
     OBJ writes ``<stem>.mtl`` and ``<stem>.png`` beside the mesh when a texture is given; GLB
     embeds it. Returns the mesh path.
     """
-    import PIL.Image
-    import trimesh
-    from trimesh.exchange.obj import export_obj
-
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES or suffix == ".gltf":

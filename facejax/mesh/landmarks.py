@@ -16,6 +16,8 @@ file may give either name and :func:`resolve_landmarks` fills in the other.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
 
 from facejax.errors import FacejaxError
 
@@ -222,9 +224,6 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
 
 def _graph_path(vertices: np.ndarray, faces: np.ndarray, stops: list[int]) -> np.ndarray:
     """Shortest edge path on the mesh through ``stops`` in order (Dijkstra on edge lengths)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import dijkstra
-
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     w = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
     n = len(vertices)

@@ -13,7 +13,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.collections import PolyCollection  # noqa: E402
+from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
+from scipy.ndimage import gaussian_filter
 
 from facejax.atomic import atomic_path  # noqa: E402
 from facejax.mesh.facemesh import FaceMesh  # noqa: E402
@@ -31,7 +32,6 @@ def _rot_y(deg: float) -> np.ndarray:
 def _face_colours(face: FaceMesh, textured: bool) -> np.ndarray:
     if not textured or face.texture is None or face.texture.size == 0:
         return np.tile(np.array([0.85, 0.68, 0.58]), (face.nface, 1))
-    from scipy.ndimage import gaussian_filter
 
     uv = face.uv[face.faces].mean(axis=1)
     h, w = face.texture.shape[:2]
@@ -105,8 +105,6 @@ def _langer_strokes(face: FaceMesh, ax, yaw_deg: float, every: int) -> None:
     sel = sel[nv[sel, 2] > 0.3]
     L = 0.0035
     seg = np.stack([v[sel, :2] - L * d[sel, :2], v[sel, :2] + L * d[sel, :2]], axis=1)
-    from matplotlib.collections import LineCollection
-
     ax.add_collection(LineCollection(seg, colors="k", linewidths=0.6, zorder=6))
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
+from scipy.spatial import cKDTree
 
 from facejax.errors import FacejaxError
 from facejax.mesh import layout as L
@@ -38,6 +39,7 @@ from facejax.mesh.landmarks import (
     missing_required,
     resolve_landmarks,
 )
+from facejax.mesh.texture import frontal_uv, skin_texture
 
 # Landmarks whose place on the skull varies little between people: used to fit the template.
 RIGID_FIT = tuple(ibug_name(i) for i in (8, 27, 28, 29, 30, 31, 33, 35, 36, 39, 42, 45, 48, 51,
@@ -278,8 +280,6 @@ def annotate_face(vertices: np.ndarray, faces: np.ndarray, landmarks: dict[str, 
     if np.sum(fn[front, 2]) < 0:
         f = f[:, ::-1].copy()
     if fill_landmarks:
-        from scipy.spatial import cKDTree
-
         tree = cKDTree(v)
         for key in ALL_NAMES:
             if key in lm or key not in tmpl:
@@ -296,12 +296,8 @@ def annotate_face(vertices: np.ndarray, faces: np.ndarray, landmarks: dict[str, 
     langer = langer_lines(v, normals, tmpl, s)
     hinge = np.array([tmpl["hinge_l"], tmpl["hinge_r"]])
     if uv is None:
-        from facejax.mesh.texture import frontal_uv
-
         uv = frontal_uv(v / s)
     if texture is None:
-        from facejax.mesh.texture import skin_texture
-
         texture = skin_texture()
     return FaceMesh(
         vertices=v,

@@ -41,6 +41,7 @@ import numpy as np
 
 from facejax.errors import FacejaxError
 from facejax.mesh.facemesh import FaceMesh
+from facejax.mesh.layout import template
 
 GENERIC_OUTER_CANTHAL = 0.09  # m, SCIENCE.md §3
 
@@ -109,8 +110,6 @@ class MuscleGeometry:
 
 @functools.lru_cache(maxsize=1)
 def _unsided_template_names() -> frozenset[str]:
-    from facejax.mesh.layout import template
-
     return frozenset(k for k in template() if not k.endswith(("_l", "_r")))
 
 
@@ -142,7 +141,6 @@ class _Landmarks:
             return np.asarray(v[lm[key]], np.float64)
         # A mask cut tighter than the generic face (no zygion, no trichion): the generic
         # template's point at this face's scale, in the same face frame.
-        from facejax.mesh.layout import template
 
         tmpl = template()
         if key not in tmpl:

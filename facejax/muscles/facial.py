@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from facejax.errors import FacejaxError
 from facejax.mesh.facemesh import FaceMesh
 from facejax.muscles import hill
 from facejax.muscles.anatomy import MUSCLE_NAMES, MuscleGeometry, place_muscles
@@ -107,8 +108,6 @@ def build_muscles(face: FaceMesh, rest: np.ndarray, nlayer: int, dtype=np.float3
         w = insertion_weights(face, g)
         idx = np.flatnonzero(w > 1e-6 * w.max()) if w.max() > 0 else np.zeros(0, np.int64)
         if len(idx) == 0:
-            from facejax.errors import FacejaxError
-
             raise FacejaxError(f"muscle {g.name}: its insertion region holds no vertex of "
                                f"this mesh (centre {np.round(g.centre, 4).tolist()} m)")
         nodes = layer * nv + idx

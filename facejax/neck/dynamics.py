@@ -492,3 +492,14 @@ def check_stability(model: NeckModel, safety: float = 0.5) -> None:
         raise FacejaxError(
             f"neck.dt = {dt:g} s is unstable for these joint springs (limit {limit:.3g} s); "
             f"use dt <= {safety * limit:.3g} s or softer springs")
+
+
+def neck_from_config(neck, dtype=None) -> NeckModel:
+    """The neck of a ``[neck]`` section (:class:`facejax.config.NeckConfig`, or its dict): the
+    skeleton's spring scale, the time step and the Hill curves, with the time step checked
+    against the stability limit."""
+    get = neck.get if isinstance(neck, dict) else lambda k: getattr(neck, k)
+    skel = build_skeleton(stiffness_scale=get("stiffness_scale"), dt=get("dt"))
+    model = make_neck(skel, curves=get("curves"), dtype=dtype)
+    check_stability(model)
+    return model

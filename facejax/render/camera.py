@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from facejax.errors import FacejaxError
+from facejax.jsonfile import read_json
 
 # Below this squared angle (rad²) Rodrigues uses its Taylor series: the closed form's 0/0 would
 # poison gradients at the identity, and the series is exact to ~θ⁶/5040 ≈ 2e-16 there.
@@ -293,3 +294,13 @@ def camera_from_json(d: Mapping, where: str = "camera") -> Camera:
                 f"{where}: 'distortion' must be all zeros (lens distortion is not modelled)"
             )
     return Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], R, t, width, height)
+
+
+def camera_from_config(camera) -> Camera:
+    """The camera of the ``[camera]`` section: its ``file`` (a camera.json) when set, else the
+    orbit camera of its keys."""
+    if camera.file is not None:
+        data = read_json(camera.file)
+        return camera_from_json(data, where=str(camera.file))
+    return orbit_camera(camera.width, camera.height, camera.azimuth_deg, camera.elevation_deg,
+                        camera.distance, camera.fov_deg, camera.target)

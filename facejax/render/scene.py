@@ -11,17 +11,37 @@ from __future__ import annotations
 import contextlib
 import math
 
+import cv2
 import numpy as np
 
-from facejax.face.eyes import eye_meshes
+from facejax.face.eyes import SIDES, eye_geometry, gaze_direction
 from facejax.mesh.facemesh import FaceMesh
+from facejax.render.camera import frontal_camera, posed_camera, project
+from facejax.render.raster import Mesh, Renderer, eye_sphere
+
+
+def eye_meshes(face: FaceMesh, yaw: float = 0.0, pitch: float = 0.0, transform=None) -> list:
+    """Renderable eyeballs (:func:`facejax.render.raster.eye_sphere`) looking along the gaze.
+
+    transform: optional (R (3, 3), t (3,)) rigid head pose applied to the eyes.
+    Empty for a face without canthus landmarks.
+    """
+    need = [f"{c}canthion_{side}" for c in ("endo", "exo") for side in SIDES]
+    if not all(k in face.landmarks for k in need):
+        return []  # a mesh without eye landmarks: nothing to place the eyes by
+    c, r = eye_geometry(face)
+    g = gaze_direction(yaw, pitch)
+    if transform is not None:
+        rot, t = transform
+        c = c @ np.asarray(rot).T + t
+        g = np.asarray(rot) @ g
+    return [eye_sphere(c[k], r[k], g, iris_radius=0.5 * r[k], pupil_radius=0.2 * r[k])
+            for k in range(2)]
 
 
 def framing_camera(face: FaceMesh, width: int, height: int, fov_deg: float = 25.0,
                    margin: float = 1.15):
     """A frontal camera whose view holds the whole face with ``margin`` around it."""
-    from facejax.render.camera import frontal_camera
-
     lo, hi = face.vertices.min(0), face.vertices.max(0)
     target = tuple(0.5 * (lo + hi))
     aspect = width / height
@@ -36,8 +56,6 @@ def view_pose(face: FaceMesh, yaw_deg: float = 0.0, pitch_deg: float = 0.0):
     subject's left, its right cheek toward the camera) and then ``pitch_deg`` about the
     horizontal one (positive: chin up), about the centre of its bounding box, so that it stays
     in a :func:`framing_camera`'s view."""
-    import cv2
-
     # (Negated: a positive turn about +x tips the nose down, the chin toward the chest.)
     a, b = math.radians(yaw_deg), -math.radians(pitch_deg)
     yaw = np.array([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0],
@@ -55,8 +73,6 @@ ORAL_CAVITY_RGB = (0.22, 0.07, 0.07)
 def oral_cavity(face: FaceMesh):
     """A dark backdrop behind the mouth slit, so an open mouth shows a mouth, not the
     background: a flat ellipse 2.5 cm behind the lips (inside the chin's curve)."""
-    from facejax.render.raster import Mesh
-
     lm, v = face.landmarks, face.vertices
     if not all(k in lm for k in ("cheilion_l", "cheilion_r", "stomion")):
         return None
@@ -84,8 +100,6 @@ class FaceRenderer:
 
     def __init__(self, face: FaceMesh, width: int = 512, height: int = 512, camera=None,
                  light=None, supersample: int = 2, background=(245, 245, 245)):
-        from facejax.render.raster import Renderer
-
         self.face = face
         self.mouth = oral_cavity(face)
         self.camera = camera if camera is not None else framing_camera(face, width, height)
@@ -100,8 +114,6 @@ class FaceRenderer:
         gaze: (yaw, pitch) rad. head_pose: optional (rvec (3,), tvec (3,)) rigid head motion.
         colors: optional (nvert, 3) per-vertex RGB in [0, 1] instead of the texture.
         """
-        from facejax.render.raster import Mesh
-
         face = self.face
         if colors is None:
             skin_mesh = Mesh(skin, face.faces, uv=face.uv, texture=face.texture)
@@ -116,8 +128,6 @@ class FaceRenderer:
     def visible(self, skin: np.ndarray, points: np.ndarray, head_pose=None) -> np.ndarray:
         """(n,) bool: which face-frame points (n, 3) m, e.g. landmarks, the skin (nvert, 3)
         does not hide from the camera after ``head_pose`` (one depth render)."""
-        from facejax.render.raster import Mesh
-
         with self._posed(head_pose):
             return self.renderer.visible([Mesh(skin, self.face.faces)], points)
 
@@ -127,7 +137,6 @@ class FaceRenderer:
         if head_pose is None:
             yield
             return
-        from facejax.render.camera import posed_camera
 
         cam = self.renderer.camera
         self.renderer.camera = posed_camera(cam, *head_pose)
@@ -144,7 +153,5 @@ class FaceRenderer:
 
     def project(self, points: np.ndarray, head_pose=None) -> np.ndarray:
         """(n, 2) pixel coordinates of face-frame points (n, 3), after the head pose."""
-        from facejax.render.camera import posed_camera, project
-
         cam = self.camera if head_pose is None else posed_camera(self.camera, *head_pose)
         return np.asarray(project(cam, np.asarray(points)))

@@ -84,6 +84,11 @@ class TissueParams:
     contact_stiffness_ratio: float = 50.0  # skull-contact penalty relative to the local column
     gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)  # m/s², face frame (upright head)
 
+    @classmethod
+    def from_config(cls, tissue) -> TissueParams:
+        """From the ``[tissue]`` section (:class:`facejax.config.TissueConfig`): the same keys."""
+        return cls(**{f.name: getattr(tissue, f.name) for f in dataclasses.fields(cls)})
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Lattice:

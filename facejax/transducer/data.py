@@ -32,12 +32,20 @@ import hashlib
 import json
 import math
 import shutil
+import tempfile
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from facejax.atomic import atomic_path, write_json
 from facejax.errors import FacejaxError
+from facejax.face.reduced import model_key
+from facejax.render.camera import camera_to_json
+from facejax.transducer.sampling import TEST_SAMPLERS, control_names, sample_controls, sample_poses
+from facejax.transducer.solve import BFGSSolver, neutral_stiffness_inv, points_batch, project_batch
 
 DATASET_FORMAT = "facejax-transducer-dataset"
 DATASET_VERSION = 1
@@ -71,8 +79,6 @@ class GeneratorConfig:
     tol: float = 1e-6
 
     def __post_init__(self):
-        from facejax.transducer.sampling import TEST_SAMPLERS
-
         if self.sampler not in TEST_SAMPLERS:
             raise FacejaxError(f"transducer.sampler: expected one of {', '.join(TEST_SAMPLERS)}"
                                f", got {self.sampler!r}")
@@ -145,9 +151,6 @@ class Dataset:
 def observer_identity(obs) -> dict:
     """What the features depend on besides the samples: model hash, camera, feature vertices,
     basis rank and a hash of the basis."""
-    from facejax.face.reduced import model_key
-    from facejax.render.camera import camera_to_json
-
     h = hashlib.sha256()
     for a in (obs.basis.origin, obs.basis.basis):
         h.update(np.ascontiguousarray(np.asarray(a)).tobytes())
@@ -160,8 +163,6 @@ def observer_identity(obs) -> dict:
 def sample_chunk(gen: GeneratorConfig, i: int, npoint: int):
     """``(u, pose, noise, group)`` of chunk ``i``: the equilibria's controls (m, NFIT), and per
     row the pose (rows, 6), the noise (rows, npoint, 2) px and the equilibrium index (rows,)."""
-    from facejax.transducer.sampling import sample_controls, sample_poses
-
     neq, rows = gen.chunk_rows(i)
     u = sample_controls(np.random.default_rng([gen.seed, 0, i]), neq, gen.sampler)
     pose = sample_poses(np.random.default_rng([gen.seed, 1, i]), rows, gen.pose_range_deg,
@@ -182,18 +183,12 @@ def auto_vmap_width() -> int:
     lanes gain little from being batched: the default training (configs/transducer.toml) was
     still generating after 10.5 minutes vmapped in pairs, against ~5-7 minutes one after the
     other (``lax.map``). On an accelerator the lanes are what fills the device."""
-    import jax
-
     return 1 if jax.default_backend() == "cpu" else ACCELERATOR_VMAP_WIDTH
 
 
 def _solve_chunk(obs, kinv, gen: GeneratorConfig, u: np.ndarray, tick):
     """(points (m, n, 3), update sizes (m,)) of the chunk's equilibria, in padded batches of
     ``batch_size`` (at least the vmap width) equilibria."""
-    import jax.numpy as jnp
-
-    from facejax.transducer.solve import BFGSSolver, points_batch
-
     dtype = np.asarray(obs.basis.origin).dtype
     solver = BFGSSolver(iterations=gen.iterations, tol=gen.tol)
     width = gen.vmap_width or auto_vmap_width()
@@ -213,10 +208,6 @@ def _solve_chunk(obs, kinv, gen: GeneratorConfig, u: np.ndarray, tick):
 
 
 def _project(obs, pose: np.ndarray, points: np.ndarray) -> np.ndarray:
-    import jax.numpy as jnp
-
-    from facejax.transducer.solve import project_batch
-
     dtype = np.asarray(obs.basis.origin).dtype
     return np.asarray(project_batch(obs, jnp.asarray(pose, dtype), jnp.asarray(points, dtype)))
 
@@ -235,8 +226,6 @@ def _read_chunk(path: Path, m: int) -> dict | None:
 
 
 def _write_npz(path: Path, arrays: dict) -> None:
-    from facejax.atomic import atomic_path
-
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
@@ -250,11 +239,6 @@ def generate_dataset(obs, gen: GeneratorConfig, chunk_dir: str | Path | None = N
     default a temporary folder, removed). progress: a rich ``Progress`` (or anything with
     ``add_task``/``advance``). on_chunk(i): called after chunk ``i`` is on disk.
     """
-    import tempfile
-
-    from facejax.atomic import write_json
-    from facejax.transducer.solve import neutral_stiffness_inv
-
     t0 = time.perf_counter()
     ident = observer_identity(obs)
     npoint = len(ident["vertices"])
@@ -305,7 +289,6 @@ def generate_dataset(obs, gen: GeneratorConfig, chunk_dir: str | Path | None = N
             shutil.rmtree(folder, ignore_errors=True)
     ds = Dataset(**arrays)
     finite = ds.valid()
-    from facejax.transducer.sampling import control_names
 
     ds.meta = {**stamp, "seed": gen.seed, "control_names": list(control_names()),
                "counts": {"samples": len(ds), "equilibria": gen.nequilibria,
@@ -323,8 +306,6 @@ def meta_path(path: str | Path) -> Path:
 
 def save_dataset(path: str | Path, ds: Dataset) -> None:
     """Write ``ds`` to ``path`` (.npz) and its metadata to ``path`` with ``.json``, atomically."""
-    from facejax.atomic import write_json
-
     path = Path(path)
     if path.suffix != ".npz":
         raise FacejaxError(f"dataset {path}: expected a .npz file name")

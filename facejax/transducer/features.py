@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from facejax.fit.observe import NFIT, Observer, points_3d, project_points
+from facejax.transducer.solve import equilibrium_bfgs, neutral_stiffness_inv
 
 
 class Neutral(eqx.Module):
@@ -39,8 +40,6 @@ def neutral(obs: Observer, q: jax.Array | None = None) -> Neutral:
     dtype = obs.basis.origin.dtype
     u0 = jnp.zeros(NFIT, dtype)
     if q is None:
-        from facejax.transducer.solve import equilibrium_bfgs, neutral_stiffness_inv
-
         q, _ = equilibrium_bfgs(obs, neutral_stiffness_inv(obs), u0)
     p0 = points_3d(obs, u0, q)
     xy = p0[:, :2] - jnp.mean(p0[:, :2], axis=0)

@@ -22,7 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from facejax.atomic import atomic_path, write_json
 from facejax.errors import FacejaxError
+from facejax.fit.observe import FIT_CONTROLS, NFIT, fit_bounds
+from facejax.transducer.features import batch_inputs, neutral_jit
 
 FORMAT = "facejax-transducer"
 VERSION = 1
@@ -77,8 +80,6 @@ class Transducer(eqx.Module):
 
 
 def make_transducer(mlp: MLP, x_mean, x_std, vertices, dtype=jnp.float32) -> Transducer:
-    from facejax.fit.observe import fit_bounds
-
     lo, hi = fit_bounds()
     return Transducer(mlp=mlp, x_mean=jnp.asarray(x_mean, dtype), x_std=jnp.asarray(x_std, dtype),
                       lo=jnp.asarray(lo, dtype), hi=jnp.asarray(hi, dtype),
@@ -94,9 +95,6 @@ def _hyper(tr: Transducer) -> dict:
 
 def save_transducer(folder: str | Path, tr: Transducer, extra: dict | None = None) -> None:
     """Write ``transducer.eqx`` and ``transducer.json`` into ``folder`` (each atomically)."""
-    from facejax.atomic import atomic_path, write_json
-    from facejax.fit.observe import FIT_CONTROLS
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     with atomic_path(folder / WEIGHTS) as tmp:
@@ -117,8 +115,6 @@ def save_transducer(folder: str | Path, tr: Transducer, extra: dict | None = Non
 def load_transducer(path: str | Path) -> Transducer:
     """The :class:`Transducer` saved in folder ``path`` (one-line :class:`FacejaxError` when the
     folder is missing, is not a transducer folder, or its files are damaged)."""
-    from facejax.fit.observe import FIT_CONTROLS, NFIT
-
     folder = Path(path)
     where = f"transducer {folder}"
     if not folder.is_dir():
@@ -169,8 +165,6 @@ def load_transducer(path: str | Path) -> Transducer:
 
 @eqx.filter_jit
 def _predict(tr: Transducer, obs, ref, uv, pose, weight):
-    from facejax.transducer.features import batch_inputs
-
     x = batch_inputs(obs, ref, uv, pose, weight)
     return jax.vmap(tr)(x.astype(tr.x_mean.dtype))
 
@@ -181,7 +175,7 @@ def check_points(tr: Transducer, obs) -> None:
     if v != tr.vertices:
         raise FacejaxError(f"transducer: trained on {len(tr.vertices)} feature points, the "
                            f"observer has {len(v)} different ones (use the same landmark "
-                           "scheme, facejax.vision.track.default_landmark_vertices)")
+                           "scheme, facejax.vision.points.default_landmark_vertices)")
 
 
 def predict(tr: Transducer, obs, uv, pose, confidence=None, ref=None) -> np.ndarray:
@@ -190,8 +184,6 @@ def predict(tr: Transducer, obs, uv, pose, confidence=None, ref=None) -> np.ndar
 
     confidence (nframe, n): points with 0 (or a non-finite ``uv``) count as unmoved. ref: the
     :class:`~facejax.transducer.features.Neutral` of ``obs`` (computed when not given)."""
-    from facejax.transducer.features import neutral_jit
-
     check_points(tr, obs)
     uv = np.asarray(uv, np.float64)
     pose = np.asarray(pose, np.float64)

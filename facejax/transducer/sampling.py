@@ -31,6 +31,7 @@ from facejax.face.expressions import (
     au_controls,
     expression_controls,
 )
+from facejax.fit.observe import FIT_CONTROLS, FIT_INDEX, fit_bounds
 
 SAMPLERS = ("mixed", "au", "uniform", "expressions")
 TEST_SAMPLERS = (*SAMPLERS, "au_heldout")
@@ -44,21 +45,15 @@ _AUS = tuple(ACTION_UNITS)
 
 
 def _fit_index() -> np.ndarray:
-    from facejax.fit.observe import FIT_INDEX
-
     return np.asarray(FIT_INDEX)
 
 
 def _bounds() -> tuple[np.ndarray, np.ndarray]:
-    from facejax.fit.observe import fit_bounds
-
     return fit_bounds()
 
 
 def _sides() -> tuple[np.ndarray, np.ndarray]:
     """Boolean masks over FIT_CONTROLS of the left and the right controls."""
-    from facejax.fit.observe import FIT_CONTROLS
-
     left = np.array([n.endswith("_l") for n in FIT_CONTROLS])
     right = np.array([n.endswith("_r") for n in FIT_CONTROLS])
     return left, right
@@ -102,8 +97,6 @@ def _expression_sample(rng: np.random.Generator) -> np.ndarray:
 
 
 def _jaw_lids(rng: np.random.Generator, u: np.ndarray) -> np.ndarray:
-    from facejax.fit.observe import FIT_CONTROLS
-
     u = u.copy()
     if rng.random() < 0.3:
         u[FIT_CONTROLS.index("jaw_open")] = rng.uniform(0.0, JAW_OPEN_MAX)
@@ -153,7 +146,5 @@ def sample_poses(rng: np.random.Generator, n: int, range_deg: float,
 
 
 def control_names() -> tuple[str, ...]:
-    from facejax.fit.observe import FIT_CONTROLS
-
     return FIT_CONTROLS
 

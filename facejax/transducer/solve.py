@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from facejax.face.controls import face_controls
+from facejax.face.model import Controls
 from facejax.face.reduced import bfgs_equilibrium, reduced_energy
 from facejax.fit.observe import Observer, full_controls, points_3d, project_points
 
@@ -43,7 +44,6 @@ def neutral_stiffness_inv(obs: Observer) -> jax.Array:
     kinv = getattr(obs.basis, "stiffness_inv", None)
     if kinv is not None:
         return jnp.asarray(kinv)
-    from facejax.face.model import Controls
 
     q = jnp.zeros(obs.basis.rank, obs.basis.origin.dtype)
     h = jax.jit(jax.jacfwd(jax.grad(reduced_energy)))(

@@ -20,7 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from facejax.atomic import atomic_path
 from facejax.errors import FacejaxError
+from facejax.fit.observe import fit_bounds
+from facejax.plotting import pyplot
+from facejax.transducer.data import observer_identity
+from facejax.transducer.features import batch_inputs, neutral_jit
 from facejax.transducer.model import MLP, Transducer, make_transducer
 
 SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")
@@ -216,8 +221,6 @@ def fit_mlp(x: np.ndarray, y01: np.ndarray, s: TrainSettings = TrainSettings(),
 
 def dataset_inputs(obs, ds, batch: int = 512, ref=None, clean: bool = False) -> np.ndarray:
     """(N, nin) network inputs of a dataset's features (``clean``: without the noise)."""
-    from facejax.transducer.features import batch_inputs, neutral_jit
-
     dtype = np.asarray(obs.basis.origin).dtype
     ref = neutral_jit(obs) if ref is None else ref
     uv = ds.uv_clean if clean else ds.uv
@@ -235,8 +238,6 @@ def dataset_inputs(obs, ds, batch: int = 512, ref=None, clean: bool = False) -> 
 
 def scaled_targets(u: np.ndarray) -> np.ndarray:
     """Controls (N, NFIT) → [0, 1] per control range."""
-    from facejax.fit.observe import fit_bounds
-
     lo, hi = fit_bounds()
     return (np.asarray(u, np.float64) - lo) / (hi - lo)
 
@@ -245,8 +246,6 @@ def train_transducer(obs, ds, s: TrainSettings = TrainSettings(), progress=None
                      ) -> tuple[Transducer, TrainResult]:
     """Train on dataset ``ds`` observed through ``obs``: inputs from its noisy features, targets
     its controls; samples with non-finite features are dropped."""
-    from facejax.transducer.data import observer_identity
-
     ident = observer_identity(obs)
     meta_v = ds.meta.get("observer", {}).get("vertices")
     if meta_v is not None and list(meta_v) != ident["vertices"]:
@@ -261,12 +260,8 @@ def train_transducer(obs, ds, s: TrainSettings = TrainSettings(), progress=None
 
 def plot_history(path, res: TrainResult, title: str = "transducer training", dpi: int = 130):
     """Training and validation loss (log scale) and the learning rate per epoch, as a PNG."""
-    import matplotlib
+    plt = pyplot()
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from facejax.atomic import atomic_path
 
     h = res.history
     fig, ax = plt.subplots(figsize=(7, 4.2), layout="constrained")

@@ -20,6 +20,8 @@ import cv2
 import numpy as np
 
 from facejax.errors import FacejaxError
+from facejax.muscles.anatomy import place_muscles
+from facejax.muscles.facial import insertion_weights
 
 MIN_CONFIDENCE = 0.5  # points below are dropped
 MIN_POINTS = 6  # solvePnP ITERATIVE needs >= 4; fewer than 6 is too fragile to report
@@ -89,9 +91,6 @@ def rigid_weights(ids, vertices=None, face=None) -> np.ndarray:
     AU9) when ``face`` and ``vertices`` are given. Other points get 0 (they are still used when
     too few rigid ones are confident).
     """
-    from facejax.muscles.anatomy import place_muscles
-    from facejax.muscles.facial import insertion_weights
-
     ids = np.asarray(ids, dtype=np.int64)
     w = np.isin(ids, RIGID_IBUG).astype(float)
     if face is not None and vertices is not None:

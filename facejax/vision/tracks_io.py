@@ -53,6 +53,8 @@ import numpy as np
 
 from facejax.atomic import atomic_path, write_json
 from facejax.errors import FacejaxError
+from facejax.jsonfile import parse_json
+from facejax.render.camera import camera_from_json
 
 SCHEME = "ibug68+skin"
 NIBUG = 68
@@ -78,7 +80,7 @@ def _readable(path, what: str) -> Path:
 
 def _load_json(path: Path, what: str):
     try:
-        return json.loads(path.read_text())
+        return parse_json(path.read_text(), f"{path}: {what}")
     except UnicodeDecodeError:
         raise FacejaxError(f"{path}: {what} is not a text (UTF-8) file") from None
     except json.JSONDecodeError as e:
@@ -498,8 +500,6 @@ def read_clip_json(path) -> ClipMeta:
 
 def read_camera_json(path):
     """A :class:`~facejax.render.camera.Camera` from a ``camera.json`` (camera_to_json format)."""
-    from facejax.render.camera import camera_from_json
-
     p = _readable(path, "camera file")
     data = _load_json(p, "camera file")
     if isinstance(data, Mapping) and "camera" in data and "K" not in data:

@@ -16,6 +16,10 @@ import numpy as np
 from facejax.atomic import atomic_path
 from facejax.errors import FacejaxError
 
+# FFmpeg's own messages ("moov atom not found") would precede our one-line error: quiet unless
+# the user asks for them. Read when the first capture opens.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
 
 def _check_frame(frame, index: int, shape: tuple[int, ...] | None, path) -> np.ndarray:
     f = np.asarray(frame)
@@ -97,6 +101,22 @@ def _open(path: str | os.PathLike) -> cv2.VideoCapture:
         cap.release()
         raise FacejaxError(f"{path}: cannot open as a video (unreadable or corrupt file)")
     return cap
+
+
+def probe_video(path: str | os.PathLike) -> tuple[int, int, float, int | None]:
+    """``(width, height, fps, frames)`` of a video, checked by decoding its first frame (fps 0.0
+    and frames None when the container does not say); a one-line error for a file that is
+    missing, unreadable or has no decodable frame."""
+    cap = _open(path)
+    try:
+        ok, bgr = cap.read()
+        if not ok:
+            raise FacejaxError(f"{path}: video has no decodable frames (corrupt or empty file)")
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        return (int(bgr.shape[1]), int(bgr.shape[0]), float(cap.get(cv2.CAP_PROP_FPS) or 0.0),
+                n if n > 0 else None)
+    finally:
+        cap.release()
 
 
 def video_fps(path: str | os.PathLike) -> float:

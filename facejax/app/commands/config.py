@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import sys
 
+from facejax.config import config_to_dict, dump_toml, load_config, parse_override
 from facejax.errors import FacejaxError
 
 
@@ -48,14 +49,10 @@ def _add_set(parser) -> None:
 
 
 def _overrides(args) -> dict:
-    from facejax.config import parse_override
-
     return dict(parse_override(text) for text in args.set)
 
 
 def cmd_show(args) -> int:
-    from facejax.config import config_to_dict, dump_toml, load_config
-
     cfg = load_config(args.file, _overrides(args), overrides_source="--set")
     if args.json:
         print(json.dumps(config_to_dict(cfg), indent=2))
@@ -65,8 +62,6 @@ def cmd_show(args) -> int:
 
 
 def cmd_validate(args) -> int:
-    from facejax.config import load_config
-
     overrides = _overrides(args)
     bad = 0
     for path in args.files:

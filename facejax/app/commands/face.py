@@ -1,9 +1,5 @@
 """``facejax info`` and ``facejax demo``: the face model's figures; gravity and the expressions.
 
-Every face command picks its face with the same options (:func:`add_face_arguments`,
-:func:`face_from_args`): ``--level N`` for the bundled generic face at Loop level N, or
-``--mesh FILE --landmarks FILE [--units m|cm|mm]`` for an imported one.
-
 ``facejax demo`` drops the face's soft tissue under gravity with the skull held fixed
 (implicit Euler at the frame step ``1/fps``, rolled out in chunks of frames so that progress can
 be shown), solves the static equilibrium for comparison, then, from that neutral face, rolls
@@ -22,37 +18,64 @@ out the onset of each of the six basic expressions (muscle-driven, implicit Eule
   face_final.obj/.glb  the final skin with its texture (the OBJ with .mtl and .png beside it)
   preview_*.png        shaded previews of the final skin (facejax.mesh.preview)
 
-Overwrite policy: the folder is built under a temporary name beside ``--out`` and renamed onto
-it only when every file is written, so ``--out`` always holds one complete run. An existing
-``--out`` is replaced only when it is empty or an earlier facejax results folder (it has a
-``config.json`` written by a facejax command); any other existing path is refused unless
-``--force`` is given, so a mistyped ``--out`` never deletes unrelated files.
+The folder is written as :mod:`facejax.app.outputs` describes: complete or not at all, and an
+existing ``--out`` replaced only when it is an earlier demo's results (or with ``--force``).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+import datetime
 import json
 import math
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from facejax.app.args import (
+    add_face_arguments,
+    check_image_px,
+    face_spec,
+    number_arg,
+    out_path,
+    positive_number,
+)
+from facejax.app.commands.fit import inverse_demo
 from facejax.app.outputs import (
     check_out,
     compiled,
-    diverged,
-    number_arg,
-    positive_number,
-    progress,
+    results_folder,
     scale,
     versions,
     write_png,
 )
+from facejax.app.progress import progress
+from facejax.atomic import write_json
+from facejax.config.choices import MAX_FRAMES
 from facejax.errors import FacejaxError
+from facejax.face.build import build, figures
+from facejax.face.expressions import BASIC_EXPRESSIONS, expression_timeline
+from facejax.face.integrate import (
+    ImplicitEuler,
+    check_time_step,
+    constant_controls,
+    equilibrium,
+    simulate,
+)
+from facejax.face.model import Controls, FaceState, skin_positions
+from facejax.face.simulation import chunk_length, divergence_error, rollout_timeline
+from facejax.mesh import save_mesh
+from facejax.mesh.preview import write_previews
+from facejax.plotting import pyplot
+from facejax.render.camera import frontal_camera
+from facejax.render.raster import Mesh, Renderer, contact_sheet
+from facejax.render.scene import FaceRenderer, eye_meshes
+from facejax.vision.video import write_video
 
-MIN_LEVEL, MAX_LEVEL = 0, 3
-UNITS = ("m", "cm", "mm")
 DEFAULT_OUT = "results/demo"
 # Named landmarks whose sag the demo reports (those the face has).
 SAG_LANDMARKS = (
@@ -63,169 +86,7 @@ SAG_LANDMARKS = (
 CMAP = "viridis"
 
 
-# ----------------------------------------------------------------------------- face options
-
-
-def add_face_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the face-selection options every face command shares."""
-    from facejax.mesh import DEFAULT_LEVEL
-
-    g = parser.add_argument_group(
-        "face", "the bundled generic face (--level), or an imported one (--mesh with --landmarks)")
-    g.add_argument("--level", type=int, metavar="N",
-                   help=f"Loop-subdivision level of the generic face, {MIN_LEVEL}-{MAX_LEVEL} "
-                        f"(default {DEFAULT_LEVEL}; 0 ~1.1k, 1 ~4.4k, 2 ~17k, 3 ~69k vertices)")
-    g.add_argument("--mesh", metavar="FILE",
-                   help="import a face mesh (OBJ, PLY, STL, GLB, glTF, OFF); needs --landmarks")
-    g.add_argument("--landmarks", metavar="FILE",
-                   help="landmark JSON for --mesh: landmark name or iBUG index -> vertex index")
-    g.add_argument("--units", metavar="UNIT",
-                   help="length unit of --mesh: m, cm or mm (default m; a face whose size reads "
-                        "as cm or mm is refused with a hint)")
-
-
-def face_spec(args: argparse.Namespace) -> dict:
-    """Validate the face options; return ``{"level": N}`` or ``{"mesh", "landmarks", "units"}``."""
-    from facejax.mesh import DEFAULT_LEVEL
-
-    mesh, landmarks = getattr(args, "mesh", None), getattr(args, "landmarks", None)
-    level, units = getattr(args, "level", None), getattr(args, "units", None)
-    if mesh is None and landmarks is None:
-        if units is not None:
-            raise FacejaxError("--units applies to an imported face: give it with --mesh")
-        level = DEFAULT_LEVEL if level is None else level
-        if not MIN_LEVEL <= level <= MAX_LEVEL:
-            raise FacejaxError(
-                f"--level must be in {MIN_LEVEL}-{MAX_LEVEL} (Loop level of the generic face), "
-                f"got {level}")
-        return {"level": int(level)}
-    if mesh is None or landmarks is None:
-        given, missing = ("--mesh", "--landmarks") if mesh is not None else ("--landmarks",
-                                                                             "--mesh")
-        raise FacejaxError(f"{given} needs {missing}: an imported face is given by both")
-    if level is not None:
-        raise FacejaxError("--level selects the generic face; it cannot be combined with --mesh")
-    if units is not None and units not in UNITS:
-        raise FacejaxError(f"--units must be one of {', '.join(UNITS)}, got {units!r}")
-    for opt, p in (("--mesh", mesh), ("--landmarks", landmarks)):
-        if not Path(p).is_file():
-            what = "is not a file" if Path(p).exists() else "does not exist"
-            raise FacejaxError(f"{opt} {p} {what}")
-    return {"mesh": str(Path(mesh).resolve()), "landmarks": str(Path(landmarks).resolve()),
-            "units": units}
-
-
-def load_spec(spec: dict):
-    """The :class:`~facejax.mesh.FaceMesh` a :func:`face_spec` describes."""
-    from facejax import mesh as M
-
-    if "level" in spec:
-        return M.generic_face(spec["level"])
-    return M.load_face(spec["mesh"], spec["landmarks"], spec["units"])
-
-
-def face_from_args(args: argparse.Namespace):
-    """The :class:`~facejax.mesh.FaceMesh` the face options of ``args`` select."""
-    return load_spec(face_spec(args))
-
-
-# ----------------------------------------------------------------------------- model figures
-
-
-@dataclasses.dataclass
-class Built:
-    face: object
-    params: object
-    lattice: object
-    model: object
-    stable_dt: float
-    times: dict
-
-
-def build(spec: dict, dtype=None) -> Built:
-    """Face, lattice, model and stable explicit step, with wall times."""
-    import numpy as np
-
-    from facejax.face.integrate import stable_time_step
-    from facejax.face.model import build_face_model
-    from facejax.tissue.lattice import TissueParams, build_lattice
-
-    times = {}
-    t = time.perf_counter()
-    face = load_spec(spec)
-    times["face_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    params = TissueParams()
-    lattice = build_lattice(face, params)
-    model = build_face_model(face, params, lattice=lattice, dtype=dtype or np.float32)
-    times["lattice_model_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    dt = float(stable_time_step(model))
-    times["stable_dt_s"] = time.perf_counter() - t
-    return Built(face, params, lattice, model, dt, times)
-
-
-def build_with_basis(spec: dict, prog=None):
-    """(:class:`Built`, :class:`~facejax.face.reduced.ReducedBasis`): the face's model and its
-    reduced basis (built once per face, a few minutes on level 0, then cached on disk), with
-    a progress task on ``prog`` when given."""
-    from facejax.face.reduced import load_or_build_basis, snapshot_count
-
-    b = build(spec)
-    n = snapshot_count(b.model)
-    task = None if prog is None else prog.add_task("reduced basis (cached after the first run)",
-                                                   total=n)
-    rb = load_or_build_basis(b.model, on_snapshot=None if prog is None
-                             else (lambda: prog.advance(task)))
-    if prog is not None:
-        prog.update(task, completed=n)
-    return b, rb
-
-
-def figures(b: Built) -> dict:
-    """The model's figures (the JSON of ``facejax info``)."""
-    import numpy as np
-
-    from facejax.tissue.lattice import LAYER_NAMES, NLAYER
-
-    face, lat, model = b.face, b.lattice, b.model
-    th = np.asarray(lat.thickness) * 1e3
-    lm = face.landmarks
-    height = None
-    if "nasion" in lm and "gnathion" in lm:
-        height = float(np.linalg.norm(face.vertices[lm["nasion"]] - face.vertices[lm["gnathion"]]))
-    lo, hi = face.vertices.min(0), face.vertices.max(0)
-    edges = face.vertices[face.faces[:, [1, 2, 0]]] - face.vertices[face.faces]
-    mass = np.asarray(model.node_mass, np.float64)
-    return {
-        "face": face.name,
-        "level": int(face.level),
-        "surface_vertices": int(face.nvert),
-        "triangles": int(face.nface),
-        "landmarks": len(lm),
-        "ibug68": all(f"ibug{i:02d}" in lm for i in range(68)),
-        "nodes": int(model.nnode),
-        "free_nodes": int(model.nfree),
-        "bone_nodes": int(model.nnode - model.nfree),
-        "free_coordinates": int(3 * model.nfree),
-        "springs": int(lat.nspring),
-        "elements": int(lat.nprism),
-        "element_type": "prism",
-        "layers": int(NLAYER),
-        "layer_names": list(LAYER_NAMES),
-        "layer_modulus_pa": [float(v) for v in np.asarray(model.layer_modulus)],
-        "total_mass_kg": float(mass.sum()),
-        "stable_dt_s": float(b.stable_dt),
-        "thinned_vertices": int(lat.thinned),
-        "spring_fit_error": float(lat.fit_error),
-        "stiffness_error": float(lat.stiffness_error),
-        "tissue_thickness_mm": {"min": float(th.min()), "median": float(np.median(th)),
-                                "max": float(th.max())},
-        "mean_edge_mm": float(np.linalg.norm(edges, axis=2).mean() * 1e3),
-        "face_height_m": height,
-        "bbox_m": {"min": [float(v) for v in lo], "max": [float(v) for v in hi]},
-        "dtype": str(np.asarray(model.rest).dtype),
-    }
+# ----------------------------------------------------------------------------- info
 
 
 def _fmt(v) -> str:
@@ -239,8 +100,6 @@ def _fmt(v) -> str:
 
 
 def figures_table(fig: dict, title: str):
-    from rich.table import Table
-
     t = Table(title=title, show_header=True, header_style="bold")
     t.add_column("quantity")
     t.add_column("value", justify="right")
@@ -297,7 +156,7 @@ def register(subparsers) -> None:
                     "beside --out and renamed onto it on success; an existing --out is replaced "
                     "only if it is empty or an earlier facejax results folder (else pass "
                     "--force).")
-    d.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+    d.add_argument("--out", type=out_path, default=DEFAULT_OUT, metavar="DIR",
                    help=f"results folder (default {DEFAULT_OUT})")
     add_face_arguments(d)
     d.add_argument("--duration", type=number_arg("--duration"), default=1.0, metavar="S",
@@ -324,14 +183,10 @@ def register(subparsers) -> None:
 
 
 def _err_console():
-    from rich.console import Console
-
     return Console(stderr=True)
 
 
 def cmd_info(args) -> int:
-    from rich.console import Console
-
     spec = face_spec(args)
     with _err_console().status("building the face model", spinner="dots"):
         b = build(spec)
@@ -347,32 +202,22 @@ def cmd_info(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    import numpy as np
-    from rich.console import Console
-
-    from facejax.face.integrate import (
-        ImplicitEuler,
-        check_time_step,
-        constant_controls,
-        equilibrium,
-        simulate,
-    )
-    from facejax.face.model import Controls, FaceState, skin_positions
-
     spec = face_spec(args)
     if not (math.isfinite(args.duration) and args.duration > 0):
         raise FacejaxError(f"--duration must be a positive number of seconds, got {args.duration}")
     if not (math.isfinite(args.fps) and 0 < args.fps <= 1000):
         raise FacejaxError(f"--fps must be in (0, 1000], got {args.fps}")
-    if not 64 <= args.size <= 2048:
-        raise FacejaxError(f"--size must be in 64-2048 pixels, got {args.size}")
+    check_image_px("--size", args.size)
     nframe = int(round(args.duration * args.fps))
     if nframe < 1:
         raise FacejaxError(
             f"--duration {args.duration} s at --fps {args.fps} gives no frame; make it at least "
             f"{1 / args.fps:.3g} s")
+    if nframe > MAX_FRAMES:
+        raise FacejaxError(f"--duration {args.duration:g} s at --fps {args.fps:g} is {nframe} "
+                           f"frames; at most {MAX_FRAMES} are simulated")
     out = Path(args.out)
-    check_out(out, args.force)
+    check_out(out, "demo", args.force)
     dt = 1.0 / args.fps
     t_start = time.perf_counter()
     console = Console()
@@ -390,7 +235,6 @@ def cmd_demo(args) -> int:
         integ = ImplicitEuler(dt)
         check_time_step(model, integ)
         controls = Controls.zeros(model)
-        from facejax.face.simulation import chunk_length
 
         chunk = chunk_length(nframe)
         ctrl = constant_controls(controls, chunk)
@@ -414,7 +258,7 @@ def cmd_demo(args) -> int:
                 times.extend(float(v) for v in np.asarray(traj.t))
                 prog.advance(task, chunk)
         except (RuntimeError, ValueError) as err:
-            raise diverged(err) from None
+            raise divergence_error(err) from None
         timings["rollout_s"] = time.perf_counter() - t
 
         task = prog.add_task("static equilibrium", total=None)
@@ -424,7 +268,7 @@ def cmd_demo(args) -> int:
             eq = eq_fn(model, controls)
             eq_skin = np.asarray(skin_positions(model, eq.x), np.float64)
         except (RuntimeError, ValueError) as err:
-            raise diverged(err) from None
+            raise divergence_error(err) from None
         timings["equilibrium_s"] = time.perf_counter() - t
         prog.update(task, total=1, completed=1)
         clips = _expression_tour(model, eq, args, prog)
@@ -435,10 +279,7 @@ def cmd_demo(args) -> int:
 
         summary = _summary(b, fig, frames, times, eq_skin, timings, args, nframe)
         config = _config(spec, b, integ, args, nframe, chunk)
-        from facejax.atomic import atomic_path
-
-        with atomic_path(out) as tmp:
-            tmp.mkdir(parents=True)
+        with results_folder(out, "demo", args.force) as tmp:
             task = prog.add_task("rendering video", total=len(frames))
             t = time.perf_counter()
             _write_media(tmp, b.face, frames, times, eq_skin, args,
@@ -453,8 +294,6 @@ def cmd_demo(args) -> int:
             timings["write_s"] = time.perf_counter() - t
             prog.update(task, total=1, completed=1)
             if not args.no_fit:
-                from facejax.app.commands.fit import inverse_demo
-
                 t = time.perf_counter()
                 (tmp / "inverse").mkdir()
                 inv = inverse_demo(tmp / "inverse", prog)
@@ -468,8 +307,6 @@ def cmd_demo(args) -> int:
             summary["files"] = sorted(p.name for p in tmp.iterdir()) + ["config.json",
                                                                         "summary.json"]
             summary["files"] = sorted(set(summary["files"]))
-            from facejax.atomic import write_json
-
             write_json(tmp / "summary.json", summary)
             write_json(tmp / "config.json", config)  # last: marks the folder as a facejax result
             prog.update(task, total=1, completed=1)
@@ -493,15 +330,11 @@ def cmd_demo(args) -> int:
 
 
 def _stats(d_mm):
-    import numpy as np
-
     return {"max": float(np.max(d_mm)), "mean": float(np.mean(d_mm)),
             "median": float(np.median(d_mm))}
 
 
 def _summary(b, fig, frames, times, eq_skin, timings, args, nframe) -> dict:
-    import numpy as np
-
     rest = frames[0]
     disp = np.linalg.norm(frames - rest, axis=2) * 1e3  # (nframe + 1, nvert) mm
     d_end, d_eq = disp[-1], np.linalg.norm(eq_skin - rest, axis=1) * 1e3
@@ -550,10 +383,6 @@ def _summary(b, fig, frames, times, eq_skin, timings, args, nframe) -> dict:
 
 
 def _config(spec, b, integ, args, nframe, chunk) -> dict:
-    import datetime
-
-    import numpy as np
-
     return {
         "command": "facejax demo",
         "face": spec,
@@ -601,9 +430,6 @@ def _nice_max(v: float) -> float:
 
 def _expression_tour(model, neutral, args, prog) -> dict:
     """Each basic expression's onset from the neutral face: ``{name: Clip}``."""
-    from facejax.face.expressions import BASIC_EXPRESSIONS, expression_timeline
-    from facejax.face.simulation import rollout_timeline
-
     n = int(round(args.expression_duration * args.expression_fps))
     task = prog.add_task(f"six basic expressions, {n} frames each",
                          total=n * len(BASIC_EXPRESSIONS))
@@ -616,20 +442,13 @@ def _expression_tour(model, neutral, args, prog) -> dict:
                                            args.expression_duration, start=neutral,
                                            on_chunk=lambda k: prog.advance(task, k))
         except (RuntimeError, ValueError) as err:
-            raise diverged(err) from None
+            raise divergence_error(err) from None
     return clips
 
 
 def _write_expression_media(tmp: Path, face, clips: dict, args) -> None:
     """video.mp4 (each expression's onset in turn, captioned) and contact_sheet.png (neutral and
     the six expressions at their end)."""
-    import cv2
-    import numpy as np
-
-    from facejax.render.raster import contact_sheet
-    from facejax.render.scene import FaceRenderer
-    from facejax.vision.video import write_video
-
     renderer = FaceRenderer(face, args.size, args.size)
     video, cells, labels = [], [], []
     first = next(iter(clips.values()))
@@ -649,13 +468,6 @@ def _write_expression_media(tmp: Path, face, clips: dict, args) -> None:
 
 
 def _write_media(tmp: Path, face, frames, times, eq_skin, args, tick) -> None:
-    import numpy as np
-
-    from facejax.mesh import save_mesh
-    from facejax.mesh.preview import write_previews
-    from facejax.render.raster import contact_sheet
-    from facejax.vision.video import write_video
-
     rest = frames[0]
     disp = np.linalg.norm(frames - rest, axis=2) * 1e3
     d_eq = np.linalg.norm(eq_skin - rest, axis=1) * 1e3
@@ -686,8 +498,6 @@ def _write_media(tmp: Path, face, frames, times, eq_skin, args, tick) -> None:
 
 def _front_order(v, f, axis: int, sign: float):
     """Triangles facing a viewer on ``sign`` × ``axis``, far to near (painter's order)."""
-    import numpy as np
-
     tri = v[f]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     depth = sign * tri[:, :, axis].mean(1)
@@ -707,11 +517,8 @@ _SAG_MARKS = {
 
 
 def _plot_sag(path: Path, face, rest, d_eq, vmax: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import matplotlib.tri as mtri
+    plt = pyplot()
+    import matplotlib.tri as mtri  # with pyplot: heavy, figures only
 
     fig, axs = plt.subplots(1, 2, figsize=(11, 6.2), layout="constrained",
                             gridspec_kw={"width_ratios": [1.0, 0.9]})
@@ -746,10 +553,7 @@ def _plot_sag(path: Path, face, rest, d_eq, vmax: float) -> None:
 
 
 def _plot_curve(path: Path, times, disp, d_eq) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
     ms = 3 if len(times) <= 40 else 0
@@ -780,11 +584,8 @@ class _FramePainter:
     HEADER = 40
 
     def __init__(self, face, size: int, vmax: float):
-        import matplotlib
-        import numpy as np
+        import matplotlib  # the colour map only; heavy, figures only
 
-        from facejax.render.camera import frontal_camera
-        from facejax.render.raster import Renderer
 
         self.face, self.size, self.vmax = face, size, vmax
         lo, hi = face.vertices.min(0), face.vertices.max(0)
@@ -795,16 +596,11 @@ class _FramePainter:
         cam = frontal_camera(size, size, distance=dist, fov_deg=fov, target=target)
         self.renderer = Renderer(cam, background=(245, 245, 245), supersample=2)
         self.cmap = matplotlib.colormaps[CMAP]
-        from facejax.face.eyes import eye_meshes
 
         self.eyes = eye_meshes(face)
         self.np = np
 
     def __call__(self, skin, d_mm, t):
-        import cv2
-
-        from facejax.render.raster import Mesh
-
         np, face, s, hh = self.np, self.face, self.size, self.HEADER
         tex = Mesh(skin, face.faces, uv=face.uv, texture=face.texture)
         col = self.cmap(np.clip(d_mm / self.vmax, 0, 1))[:, :3]
@@ -827,8 +623,6 @@ class _FramePainter:
         return img
 
     def _colour_bar(self, img):
-        import cv2
-
         np, s = self.np, self.size
         x0, w, y0, y1 = s - 34, 14, int(0.18 * s), int(0.82 * s)
         ramp = np.linspace(1, 0, y1 - y0)
@@ -850,8 +644,6 @@ class _FramePainter:
 
 
 def _summary_table(s: dict):
-    from rich.table import Table
-
     sag = s["sag_mm"]
     t = Table(title=f"facejax demo: {s['model']['face']}, {s['frames']} frames, "
                     f"{s['duration_s']:.3g} s", show_header=False)

@@ -22,24 +22,39 @@ unknown keys and wrong types are errors naming ``FILE:neck.key``); these command
     dynamic = true          # fit: refine through the dynamics
     maxiter = 60            # fit: iterations of the dynamic refinement
 
-The library functions :func:`simulate_into` and :func:`fit_into` write a results folder's files
-into a given folder (``facejax run`` calls them for its ``neck_simulate`` and ``neck_fit`` kinds).
+:func:`simulate_into` and :func:`fit_into` write a results folder's files into a given folder
+(``facejax run`` calls them for its ``neck_simulate`` and ``neck_fit`` kinds).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
 
+import cv2
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from facejax.app.args import out_path
+from facejax.app.outputs import check_out, check_out_file, results_folder
+from facejax.app.progress import progress
+from facejax.atomic import write_json, write_text
+from facejax.config import load_config as load_shared
+from facejax.config.choices import MAX_NECK_STEPS
 from facejax.errors import FacejaxError
+from facejax.neck import control as C
+from facejax.neck import dynamics as D
+from facejax.neck import inverse as I
+from facejax.neck.dynamics import neck_from_config
+from facejax.neck.inverse import matrix_to_quat, write_table_csv
+from facejax.neck.mjcf import muscle_points, to_mjcf
 
 
 def load_config(path: str | None) -> dict:
     """The ``[neck]`` table of a config file as a dict (defaults for what is missing; ``target``
     a list or None), validated by the shared schema (:func:`facejax.config.load_config`)."""
-    from facejax.config import load_config as load_shared
-
     return load_shared(path).neck.as_dict()
 
 
@@ -50,13 +65,13 @@ def register(subparsers) -> None:
     s = sub.add_parser("simulate", help="simulate the neck and write bodies, activations, video")
     s.add_argument("--config", help="TOML file with a [neck] table")
     s.add_argument("--duration", type=float, help="simulated time in seconds (overrides config)")
-    s.add_argument("--out", required=True, help="results folder")
+    s.add_argument("--out", type=out_path, required=True, help="results folder")
     s.add_argument("--no-video", action="store_true", help="skip the MP4")
     s.set_defaults(handler=cmd_simulate)
     f = sub.add_parser("fit", help="recover the 72 activations from a head-pose CSV")
     f.add_argument("poses", help="CSV with time and skull orientation columns")
     f.add_argument("--config", help="TOML file with a [neck] table")
-    f.add_argument("--out", required=True, help="results folder")
+    f.add_argument("--out", type=out_path, required=True, help="results folder")
     f.add_argument("--static-only", action="store_true", help="skip the dynamic refinement")
     f.add_argument("--fps", type=float,
                    help="pose frame rate when the CSV has frames but no time column "
@@ -67,54 +82,38 @@ def register(subparsers) -> None:
     f.set_defaults(handler=cmd_fit)
     e = sub.add_parser("export-mjcf", help="write the neck as MuJoCo XML")
     e.add_argument("--config", help="TOML file with a [neck] table")
-    e.add_argument("--out", required=True, help="output .xml path")
+    e.add_argument("--out", type=out_path, required=True, help="output .xml path")
     e.set_defaults(handler=cmd_export)
 
 
-def build_model(cfg: dict, dtype=None):
-    """The neck of a validated config (skeleton spring scale, time step, curves), with its time
-    step checked against the stability limit."""
-    from facejax.neck import dynamics as D
-    from facejax.neck.skeleton import build_skeleton
-
-    skel = build_skeleton(stiffness_scale=cfg["stiffness_scale"], dt=cfg["dt"])
-    model = D.make_neck(skel, curves=cfg["curves"], dtype=dtype)
-    D.check_stability(model)
-    return model
-
-
 def cmd_export(args) -> int:
-    import jax
-
-    from facejax.atomic import write_text
-    from facejax.neck.mjcf import to_mjcf
-
+    out = Path(args.out)
+    check_out_file(out, ".xml")
     cfg = load_config(args.config)
     with jax.enable_x64(True):   # write the parameters exactly, not rounded to float32
-        text = to_mjcf(build_model(cfg, dtype=jax.numpy.float64))
-    write_text(args.out, text)
-    print(f"wrote {args.out}")
+        text = to_mjcf(neck_from_config(cfg, dtype=jax.numpy.float64))
+    write_text(out, text)
+    print(f"wrote {out}")
     return 0
 
 
-def _progress():
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), TimeElapsedColumn(),
-                    transient=False)
+def _check_steps(cfg: dict) -> None:
+    steps = int(round(cfg["duration"] / cfg["dt"]))
+    if steps > MAX_NECK_STEPS:
+        raise FacejaxError(f"neck: duration {cfg['duration']:g} s at dt {cfg['dt']:g} s is "
+                           f"{steps} steps; at most {MAX_NECK_STEPS} are simulated")
 
 
 def cmd_simulate(args) -> int:
-    from facejax.atomic import atomic_path
-
     cfg = load_config(args.config)
     if args.duration is not None:
         if not args.duration > 0:
             raise FacejaxError(f"--duration must be > 0, got {args.duration}")
         cfg["duration"] = args.duration
+    _check_steps(cfg)
     out = Path(args.out)
-    with _progress() as prog, atomic_path(out) as tmp:
-        tmp.mkdir(parents=True)
+    check_out(out, "neck simulate")
+    with progress() as prog, results_folder(out, "neck simulate") as tmp:
         task = prog.add_task("neck simulate", total=4)
 
         def stage(what: str) -> None:
@@ -131,17 +130,9 @@ def simulate_into(folder: Path, cfg: dict, video: bool = True, stage=None) -> di
     """Simulate the neck of ``cfg`` (a :func:`load_config` dict) and write ``bodies.csv``,
     ``activations.csv``, ``neck.mp4`` (with ``video``) and ``summary.json`` into ``folder``
     (which must exist); returns the summary. ``stage(what)`` is called as each stage starts."""
-    import jax.numpy as jnp
-    import numpy as np
-
-    from facejax.atomic import write_json
-    from facejax.neck import control as C
-    from facejax.neck import dynamics as D
-    from facejax.neck.inverse import matrix_to_quat, write_table_csv
-
     stage = stage or (lambda what: None)
     folder = Path(folder)
-    model = build_model(cfg)
+    model = neck_from_config(cfg)
     steps = int(round(cfg["duration"] / cfg["dt"]))
     state0 = D.rest_state(model)
     tau_ext = jnp.zeros((steps, model.ndof), dtype=model.dt.dtype)
@@ -162,7 +153,6 @@ def simulate_into(folder: Path, cfg: dict, video: bool = True, stage=None) -> di
         tau_ext = tau_ext.at[k0:k0 + npulse].set(jv[-1] @ force.astype(model.dt.dtype))
     stage("integrating")
     if cfg["reflex"] and sol is not None:
-        import equinox as eqx
         reflex = C.make_reflex(model, sol.q, sol.act)
         _, tr = eqx.filter_jit(C.rollout_reflex)(model, state0, reflex, tau_ext)
     else:
@@ -214,11 +204,6 @@ def simulate_into(folder: Path, cfg: dict, video: bool = True, stage=None) -> di
 
 
 def _poses(model, q):
-    import jax
-    import numpy as np
-
-    from facejax.neck import dynamics as D
-
     f = jax.jit(jax.vmap(lambda qq: D.body_poses(model, qq)))
     pos, rot = f(q)
     return np.asarray(pos, dtype=float), np.asarray(rot, dtype=float)
@@ -227,13 +212,6 @@ def _poses(model, q):
 def _write_video(path: Path, model, q, act, times, fps: int) -> str:
     """Side view (sagittal) and front view of the skeleton with muscles as lines coloured by
     activation (blue → red), MP4 via OpenCV's mp4v codec."""
-    import cv2
-    import jax
-    import numpy as np
-
-    from facejax.neck import dynamics as D
-    from facejax.neck.mjcf import muscle_points
-
     dt = float(times[1] - times[0]) if len(times) > 1 else 1.0
     stride = max(1, int(round(1.0 / (fps * dt))))
     idx = np.arange(0, len(times), stride)
@@ -279,21 +257,18 @@ def _write_video(path: Path, model, q, act, times, fps: int) -> str:
 
 
 def cmd_fit(args) -> int:
-    from facejax.atomic import atomic_path
-    from facejax.neck import inverse as I
-
     cfg = load_config(args.config)
     out = Path(args.out)
-    with _progress() as prog:
+    check_out(out, "neck fit")
+    poses = I.load_head_pose(args.poses, fps=args.fps, reference=args.pose_reference)
+    with progress() as prog:
         task = prog.add_task("neck fit: static optimisation", total=3)
 
         def stage(what: str) -> None:
             prog.advance(task)
             prog.update(task, description=f"neck fit: {what}")
 
-        poses = I.load_head_pose(args.poses, fps=args.fps, reference=args.pose_reference)
-        with atomic_path(out) as tmp:
-            tmp.mkdir(parents=True)
+        with results_folder(out, "neck fit") as tmp:
             summary = fit_into(tmp, cfg, poses, static_only=args.static_only, stage=stage,
                                source=args.poses)
             prog.advance(task)
@@ -309,15 +284,12 @@ def fit_into(folder: Path, cfg: dict, poses, static_only: bool = False, stage=No
     result, or a CSV path read with its defaults) with the neck of ``cfg`` and write the fit's
     tables and ``summary.json`` into ``folder`` (which must exist); returns the summary.
     ``source`` names the poses file in the summary."""
-    from facejax.atomic import write_json
-    from facejax.neck import inverse as I
-
     stage = stage or (lambda what: None)
     if isinstance(poses, str | Path):
         source = poses if source is None else source
         poses = I.load_head_pose(poses)
     times, rot = poses.times, poses.rotations
-    model = build_model(cfg)
+    model = neck_from_config(cfg)
     I.frame_steps(model, times)
     static = I.static_inverse(model, times, rot, cfg["tone"])
     dynamic = not static_only and cfg["dynamic"]
@@ -335,9 +307,3 @@ def fit_into(folder: Path, cfg: dict, poses, static_only: bool = False, stage=No
                "dynamic": dynamic, **summary}
     write_json(Path(folder) / "summary.json", summary)
     return summary
-
-
-def _argparse_check() -> argparse.ArgumentParser:  # pragma: no cover - for ad-hoc use
-    parser = argparse.ArgumentParser(prog="facejax")
-    register(parser.add_subparsers(dest="command"))
-    return parser

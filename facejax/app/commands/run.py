@@ -12,7 +12,15 @@ overrides keys (``--set video.fps=15``, repeatable). ``--out`` defaults to ``out
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+
+from rich.console import Console
+
+from facejax.app import experiments as X
+from facejax.app.args import out_path
+from facejax.app.progress import progress
+from facejax.config import load_config, parse_override
 
 
 def register(subparsers) -> None:
@@ -23,7 +31,7 @@ def register(subparsers) -> None:
                     "files into --out; a [sweep] table runs one sub-folder per point and "
                     "writes summary.csv (a killed sweep resumes where it stopped).")
     p.add_argument("config", metavar="CONFIG", help="a .toml, .yaml/.yml or .json config")
-    p.add_argument("--out", metavar="DIR",
+    p.add_argument("--out", type=out_path, metavar="DIR",
                    help="results folder (default: output.dir, else results/<CONFIG name>)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a key, e.g. --set video.fps=15 (repeatable; the value is read "
@@ -34,12 +42,6 @@ def register(subparsers) -> None:
 
 
 def cmd_run(args) -> int:
-    from rich.console import Console
-
-    from facejax.app import experiments as X
-    from facejax.app.outputs import progress
-    from facejax.config import load_config, parse_override
-
     overrides = dict(parse_override(text) for text in args.set)
     cfg = load_config(args.config, overrides, overrides_source=f"{args.config} --set")
     source = str(args.config)
@@ -68,7 +70,5 @@ def cmd_run(args) -> int:
 
 def _unread(metrics: dict) -> list[str]:
     """``config_keys_not_read`` of a run's metrics (a sweep row holds it as JSON text)."""
-    import json
-
     keys = metrics.get("config_keys_not_read") or []
     return json.loads(keys) if isinstance(keys, str) else keys

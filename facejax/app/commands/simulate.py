@@ -24,23 +24,37 @@ import json
 import time
 from pathlib import Path
 
-from facejax.app.commands.face import add_face_arguments, build, face_spec, figures
-from facejax.app.outputs import (
-    check_out,
+import cv2
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from facejax.app.args import (
+    add_face_arguments,
+    check_image_px,
+    face_spec,
+    out_path,
     positive_number,
-    progress,
-    rollout_integrator,
-    versions,
-    write_png,
 )
+from facejax.app.outputs import check_out, results_folder, versions, write_png
+from facejax.app.progress import progress, rollout_integrator
+from facejax.atomic import write_json
+from facejax.config.choices import INTEGRATORS, MAX_FRAMES
 from facejax.errors import FacejaxError
+from facejax.face import expressions as X
+from facejax.face.build import build, figures
+from facejax.face.controls import CONTROL_NAMES, dict_from_vector
+from facejax.face.expressions import EXPRESSIONS, expression_timeline, load_timeline
+from facejax.face.simulation import divergence_error, make_integrator, rollout_timeline
+from facejax.mesh import save_mesh
+from facejax.render.raster import contact_sheet, overlay_points
+from facejax.render.scene import FaceRenderer, view_pose
+from facejax.vision.video import write_video
 
 DEFAULT_OUT = "results/simulate"
 
 
 def register(subparsers) -> None:
-    from facejax.face.expressions import EXPRESSIONS
-
     p = subparsers.add_parser(
         "simulate", help="simulate an expression or a timeline and render it",
         description="Roll the face out under a preset expression (--expression) or a keyframed "
@@ -58,7 +72,7 @@ def register(subparsers) -> None:
                    help="frame rate of the rollout and video (default: the timeline's, else 30)")
     p.add_argument("--duration", type=positive_number("--duration"), default=None, metavar="S",
                    help="seconds to simulate (default: the timeline's; 1.0 for --expression)")
-    p.add_argument("--integrator", choices=("implicit", "reduced", "explicit"),
+    p.add_argument("--integrator", choices=INTEGRATORS,
                    default="implicit",
                    help="implicit Euler at the frame step (default); reduced: the same in the "
                         "face's reduced subspace, real time on level 1 (its basis is built "
@@ -73,7 +87,7 @@ def register(subparsers) -> None:
                    help="and tilted by DEG degrees (-60 to 60; positive: chin up)")
     p.add_argument("--show-landmarks", action="store_true",
                    help="draw the 68 iBUG landmarks on the video and contact sheet")
-    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+    p.add_argument("--out", type=out_path, default=DEFAULT_OUT, metavar="DIR",
                    help=f"results folder (default {DEFAULT_OUT})")
     p.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a facejax results folder")
@@ -89,13 +103,8 @@ def register(subparsers) -> None:
 
 
 def cmd_expressions(args) -> int:
-    from rich.console import Console
-    from rich.table import Table
-
-    from facejax.face import expressions as X
-
     if args.format:
-        print(X.__doc__.split("**Timelines**", 1)[1].strip())
+        print("Timelines" + X.__doc__.split("**Timelines**", 1)[1].rstrip())
         return 0
     info = X.describe()
     if args.json:
@@ -119,8 +128,6 @@ def cmd_expressions(args) -> int:
 
 
 def _timeline(args):
-    from facejax.face.expressions import expression_timeline, load_timeline
-
     if args.expression is not None:
         if args.intensity > 1:
             raise FacejaxError(f"--intensity must be in [0, 1], got {args.intensity}")
@@ -133,14 +140,8 @@ def _timeline(args):
 
 
 def cmd_simulate(args) -> int:
-    from rich.console import Console
-
-    from facejax.atomic import atomic_path, write_json
-    from facejax.face.simulation import make_integrator, rollout_timeline
-
     spec = face_spec(args)
-    if not 64 <= args.size <= 2048:
-        raise FacejaxError(f"--size must be in 64-2048 pixels, got {args.size}")
+    check_image_px("--size", args.size)
     for name, value, limit in (("--yaw", args.yaw, 90.0), ("--pitch", args.pitch, 60.0)):
         if not -limit <= value <= limit:  # (NaN fails too)
             raise FacejaxError(f"{name} must be in [-{limit:g}, {limit:g}] degrees, got {value}")
@@ -150,8 +151,11 @@ def cmd_simulate(args) -> int:
     nframe = int(round(duration * fps))
     if nframe < 1:
         raise FacejaxError(f"--duration {duration} s at {fps} fps gives no frame")
+    if nframe > MAX_FRAMES:
+        raise FacejaxError(f"--duration {duration:g} s at {fps:g} fps gives {nframe} frames; "
+                           f"at most {MAX_FRAMES} are simulated")
     out = Path(args.out)
-    check_out(out, args.force)
+    check_out(out, "simulate", args.force)
     console = Console()
     timings = {}
     t0 = time.perf_counter()
@@ -169,18 +173,13 @@ def cmd_simulate(args) -> int:
             clip = rollout_timeline(b.model, tl, fps, duration, integrator,
                                     on_chunk=lambda n: prog.advance(task, n))
         except (RuntimeError, ValueError) as err:
-            from facejax.app.outputs import diverged
-
-            raise diverged(err) from None
+            raise divergence_error(err) from None
         timings["rollout_s"] = time.perf_counter() - t
-        with atomic_path(out) as tmp:
-            tmp.mkdir(parents=True)
+        with results_folder(out, "simulate", args.force) as tmp:
             task = prog.add_task("rendering", total=len(clip.times))
             t = time.perf_counter()
             view = None
             if args.yaw or args.pitch:
-                from facejax.render.scene import view_pose
-
                 view = view_pose(b.face, args.yaw, args.pitch)
             write_clip_media(tmp, b.face, clip, fps, args.size, lambda: prog.advance(task),
                              title=tl.source, landmarks=args.show_landmarks, head_pose=view)
@@ -207,15 +206,11 @@ def cmd_simulate(args) -> int:
 
 
 def _nonzero(vec) -> dict:
-    from facejax.face.controls import dict_from_vector
-
     return {k: round(v, 6) for k, v in dict_from_vector(vec).items() if abs(v) > 1e-12}
 
 
 def write_clip_tables(folder: Path, model, face, clip) -> None:
     """activations.csv, muscle_activation.csv, landmarks3d.csv of a clip."""
-    from facejax.face.controls import CONTROL_NAMES
-
     with open(folder / "activations.csv", "w") as fh:
         fh.write("frame,time," + ",".join(CONTROL_NAMES) + "\n")
         for k, (t, v) in enumerate(zip(clip.times, clip.controls, strict=True)):
@@ -241,15 +236,6 @@ def write_clip_media(folder: Path, face, clip, fps: float, size: int, tick, titl
     per axis; ``landmarks`` draws the iBUG-68 points; ``head_pose`` (rvec, tvec) views the head
     posed, e.g. :func:`facejax.render.scene.view_pose`), contact_sheet.png (with ``sheet``) and the
     final mesh in each of the formats ``meshes`` (face_final.obj/.glb/.ply) of a clip."""
-    import cv2
-    import numpy as np
-
-    from facejax.face.controls import CONTROL_NAMES
-    from facejax.mesh import save_mesh
-    from facejax.render.raster import contact_sheet, overlay_points
-    from facejax.render.scene import FaceRenderer
-    from facejax.vision.video import write_video
-
     gi = CONTROL_NAMES.index("gaze_yaw")
     renderer = FaceRenderer(face, size, size, supersample=supersample)
     frames = []
@@ -283,10 +269,6 @@ def write_clip_media(folder: Path, face, clip, fps: float, size: int, tick, titl
 
 
 def clip_summary(b, clip, fps: float, integrator: str, timings: dict) -> dict:
-    import numpy as np
-
-    from facejax.face.controls import dict_from_vector
-
     d = np.linalg.norm(clip.skin - clip.skin[0], axis=2) * 1e3
     peak = np.abs(clip.controls).max(0)
     sim_s = float(clip.times[-1] - clip.times[0])

@@ -3,8 +3,8 @@
 ``facejax synth TIMELINE.toml --out DIR [--head-motion none|nod|shake|turn|random]
 [--head-amplitude DEG] [--noise SIGMA] [--size W H] [--fps F] [--duration S] [--light NAME]
 [--light-azimuth DEG] [--light-elevation DEG] [--level N | --mesh ...] [--seed N] [--lossless]``
-simulates the timeline (format: :mod:`facejax.face.expressions`), renders every frame (texture, eyes
-following the gaze controls, the rigid head motion folded into the camera), adds Gaussian image
+simulates the timeline (format: :mod:`facejax.face.expressions`), renders every frame (texture,
+eyes following the gaze controls, the rigid head motion folded into the camera), adds Gaussian image
 noise and writes a clip folder that ``facejax track`` reads:
 
   video.mp4              the clip (MPEG-4 'mp4v'); with --lossless also video.mkv (FFV1, exact)
@@ -20,43 +20,46 @@ noise and writes a clip folder that ``facejax track`` reads:
   summary.json           model figures, displacement and head-motion statistics, wall times
   config.json            what was run (written with the rest: marks a facejax results folder)
 
-Head motion (about the face-frame origin, the jaw-hinge midpoint; amplitude A degrees):
-``nod`` pitch (rx) A sin(2 pi t / 1.5 s); ``shake`` yaw (ry) A sin(2 pi t / 1.5 s); ``turn`` one
-slow yaw cycle over the clip, A sin(2 pi t / duration); ``random`` smooth random rotations about
-every axis (yaw up to A, pitch 0.6 A, roll 0.3 A) and translations (up to 4 mm x A / 15 deg),
-each a sum of three seeded sinusoids of periods 0.8-4 s. Image noise: N(0, sigma) in [0, 1]
-intensity units on every channel of every pixel (seeded), then rounded to 8 bits.
-
-The folder is built beside ``--out`` and renamed onto it when complete.
+Head motion, lighting and noise: :mod:`facejax.synth`. The folder is written as
+:mod:`facejax.app.outputs` describes.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
 import numpy as np
+from rich.console import Console
 
-from facejax.app.outputs import integer_arg, number_arg
+from facejax.app.args import add_face_arguments, face_spec, integer_arg, number_arg, out_path
+from facejax.app.commands.simulate import clip_summary, write_clip_tables
+from facejax.app.outputs import check_out, results_folder, versions, write_png
+from facejax.app.progress import progress
+from facejax.atomic import write_json
+from facejax.config.choices import HEAD_MOTIONS, MAX_FRAMES
 from facejax.errors import FacejaxError
+from facejax.face.build import build
+from facejax.face.expressions import load_timeline
+from facejax.mesh import save_mesh
+from facejax.render.camera import camera_to_json, rodrigues
+from facejax.render.raster import contact_sheet
+from facejax.render.scene import FaceRenderer
+from facejax.synth import (
+    LIGHTS,
+    MAX_NOISE,
+    head_motion,
+    make_light,
+    render_frames,
+    simulate_clip,
+    truth_2d,
+)
+from facejax.vision import points as P
+from facejax.vision import tracks_io as io
+from facejax.vision.tracks_io import write_head_pose_csv
+from facejax.vision.video import write_video
 
 DEFAULT_OUT = "results/synth"
-HEAD_MOTIONS = ("none", "nod", "shake", "turn", "random")
-OSCILLATION_PERIOD_S = 1.5  # nod and shake
-# Key-light presets: (azimuth, elevation) degrees of the key light seen from the face (azimuth
-# toward image right, elevation up; (0, 0) = from the camera), and fill/ambient levels.
-LIGHTS = {
-    "default": None,  # facejax.render.raster.Light() as is: key from the upper left
-    "frontal": {"azimuth": 0.0, "elevation": 10.0},
-    "left": {"azimuth": -55.0, "elevation": 20.0},
-    "right": {"azimuth": 55.0, "elevation": 20.0},
-    "top": {"azimuth": 0.0, "elevation": 60.0},
-    "flat": {"flat": True},
-}
-MAX_NOISE = 0.5
-
-
 # ----------------------------------------------------------------------------- registration
 
 
@@ -64,8 +67,6 @@ NEUTRAL_MESH = "face_neutral.ply"  # read by facejax track beside clip.json
 
 
 def register(subparsers) -> None:
-    from facejax.app.commands.face import add_face_arguments
-
     p = subparsers.add_parser(
         "synth", help="render a synthetic face clip with its ground truth",
         description="Simulate a keyframed timeline (TOML; format in `facejax expressions "
@@ -73,7 +74,7 @@ def register(subparsers) -> None:
                     "write video.mp4, camera.json, clip.json and truth/ (activations, 3D and 2D "
                     "landmarks, head pose): a clip folder `facejax track` reads.")
     p.add_argument("timeline", metavar="TIMELINE", help="a timeline TOML file")
-    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+    p.add_argument("--out", type=out_path, default=DEFAULT_OUT, metavar="DIR",
                    help=f"results folder (default {DEFAULT_OUT})")
     p.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a facejax results folder")
@@ -112,127 +113,9 @@ def register(subparsers) -> None:
 # ----------------------------------------------------------------------------- library
 
 
-def head_motion(kind: str, amplitude_deg: float, times, seed: int = 0,
-                duration: float | None = None) -> np.ndarray:
-    """(nframe, 6) head poses ``rx, ry, rz, tx, ty, tz`` (rad, m) at ``times`` (s).
-
-    Smooth sinusoids (see the module docstring); every kind starts at the identity pose at t = 0
-    (``random`` too: its sinusoids are offset so that frame 0 is the identity).
-    """
-    t = np.asarray(times, dtype=float)
-    poses = np.zeros((len(t), 6))
-    a = math.radians(amplitude_deg)
-    if kind == "none" or a == 0.0 and kind != "random":
-        return poses
-    if kind == "nod":
-        poses[:, 0] = a * np.sin(2 * np.pi * t / OSCILLATION_PERIOD_S)
-    elif kind == "shake":
-        poses[:, 1] = a * np.sin(2 * np.pi * t / OSCILLATION_PERIOD_S)
-    elif kind == "turn":
-        span = duration if duration else (t[-1] - t[0] if len(t) > 1 else 1.0)
-        poses[:, 1] = a * np.sin(2 * np.pi * (t - t[0]) / max(span, 1e-9))
-    elif kind == "random":
-        rng = np.random.default_rng(seed)
-        scale = np.array([0.6 * a, a, 0.3 * a, *(0.004 * amplitude_deg / 15.0,) * 3])
-        for j in range(6):
-            period = rng.uniform(0.8, 4.0, 3)
-            phase = rng.uniform(0, 2 * np.pi, 3)
-            w = rng.uniform(0.5, 1.0, 3)
-            w /= w.sum()
-            s = (w[:, None] * (np.sin(2 * np.pi * t[None] / period[:, None] + phase[:, None])
-                               - np.sin(phase[:, None]))).sum(0)
-            poses[:, j] = scale[j] * s / 2.0  # |s| <= 2: stays within the scale
-    else:
-        raise FacejaxError(f"--head-motion must be one of {', '.join(HEAD_MOTIONS)}, got {kind!r}")
-    return poses
-
-
-def make_light(preset: str = "default", azimuth: float | None = None,
-               elevation: float | None = None):
-    """A :class:`facejax.render.raster.Light` from a preset and an optional key-light direction."""
-    from facejax.render.raster import Light
-
-    if preset not in LIGHTS:
-        raise FacejaxError(f"--light must be one of {', '.join(LIGHTS)}, got {preset!r}")
-    p = LIGHTS[preset] or {}
-    if p.get("flat"):
-        if azimuth is not None or elevation is not None:
-            raise FacejaxError("--light flat has no key light: drop --light-azimuth/"
-                               "--light-elevation")
-        return Light(intensity=0.0, fill=0.0, ambient=1.0, specular=0.0)
-    az = azimuth if azimuth is not None else p.get("azimuth")
-    el = elevation if elevation is not None else p.get("elevation")
-    if az is None and el is None:
-        return Light()
-    base = Light()
-    d = np.asarray(base.direction, float)
-    az0 = math.degrees(math.atan2(d[0], -d[2]))
-    el0 = math.degrees(math.atan2(-d[1], math.hypot(d[0], d[2])))
-    az = az0 if az is None else az
-    el = el0 if el is None else el
-    for opt, v in (("--light-azimuth", az), ("--light-elevation", el)):
-        if not -90.0 <= v <= 90.0:
-            raise FacejaxError(f"{opt} must be in -90..90 degrees, got {v:g}")
-    a, e = math.radians(az), math.radians(el)
-    # Camera coordinates: x right, y down, z forward; the direction points toward the light.
-    direction = (math.sin(a) * math.cos(e), -math.sin(e), -math.cos(a) * math.cos(e))
-    return Light(direction=direction)
-
-
-def add_noise(frame: np.ndarray, sigma: float, rng) -> np.ndarray:
-    """``frame`` (uint8) + N(0, sigma) in [0, 1] units, rounded and clipped to uint8."""
-    if sigma <= 0:
-        return frame
-    f = frame.astype(np.float64) + rng.normal(0.0, 255.0 * sigma, frame.shape)
-    return np.clip(np.rint(f), 0, 255).astype(np.uint8)
-
-
-def truth_2d(camera, skin: np.ndarray, landmark_vertices, poses) -> np.ndarray:
-    """(nframe, n, 2) pixels: the landmark vertices of every frame through camera and pose."""
-    from facejax.render.camera import posed_camera, project
-
-    lv = np.asarray(landmark_vertices)
-    return np.stack([np.asarray(project(posed_camera(camera, p[:3], p[3:]), x[lv]), float)
-                     for x, p in zip(skin, poses, strict=True)])
-
-
-def visibility(camera, face, skin: np.ndarray, landmark_vertices, poses) -> np.ndarray:
-    """(nframe, n) bool: landmark vertices the renderer sees (not behind the face)."""
-    from facejax.render.camera import posed_camera
-    from facejax.render.raster import Mesh, Renderer
-
-    lv = np.asarray(landmark_vertices)
-    out = []
-    for x, p in zip(skin, poses, strict=True):
-        r = Renderer(posed_camera(camera, p[:3], p[3:]))
-        out.append(r.visible([Mesh(x, face.faces)], x[lv]))
-    return np.stack(out)
-
-
-def render_frames(renderer, controls: np.ndarray, skin: np.ndarray, poses: np.ndarray,
-                  noise: float = 0.0, seed: int = 0, tick=None) -> list[np.ndarray]:
-    """Render every frame (gaze from the controls, head pose folded into the camera) + noise."""
-    from facejax.face.controls import CONTROL_NAMES
-
-    gi = CONTROL_NAMES.index("gaze_yaw")
-    gp = CONTROL_NAMES.index("gaze_pitch")
-    rng = np.random.default_rng([seed, 1])
-    frames = []
-    for k, x in enumerate(skin):
-        img = renderer.render(x, gaze=(controls[k, gi], controls[k, gp]),
-                              head_pose=(poses[k, :3], poses[k, 3:]))
-        frames.append(add_noise(np.ascontiguousarray(img), noise, rng))
-        if tick is not None:
-            tick()
-    return frames
-
-
 def write_truth(folder: Path, model, face, clip, landmark_vertices, uv, poses) -> None:
     """truth/: activations.csv, muscle_activation.csv, landmarks3d.csv, landmarks2d.csv,
     head_pose.csv."""
-    from facejax.app.commands.simulate import write_clip_tables
-    from facejax.vision.tracks_io import write_head_pose_csv
-
     folder.mkdir(parents=True, exist_ok=True)
     write_clip_tables(folder, model, face, clip)  # activations as `facejax simulate` writes them
     lv = np.asarray(landmark_vertices)
@@ -258,16 +141,6 @@ def write_clip_folder(folder: Path, built, clip, spec: dict, fps: float, size, p
     with ``integrator``) into ``folder`` (created) as ``facejax synth`` does: video.mp4 in codec
     ``fourcc`` rendered at ``supersample`` times the size per axis, contact_sheet.png with
     ``sheet``; returns the summary (also written)."""
-    from facejax.app.commands.simulate import clip_summary
-    from facejax.app.outputs import versions, write_png
-    from facejax.atomic import write_json
-    from facejax.render.camera import camera_to_json, rodrigues
-    from facejax.render.raster import contact_sheet
-    from facejax.render.scene import FaceRenderer
-    from facejax.vision import track as T
-    from facejax.vision import tracks_io as io
-    from facejax.vision.video import write_video
-
     w, h = size
     face = built.face
     timings = {}
@@ -288,13 +161,12 @@ def write_clip_folder(folder: Path, built, clip, spec: dict, fps: float, size, p
         write_png(folder / "contact_sheet.png", contact_sheet(
             [frames[i] for i in pick], ncols=4,
             labels=[f"frame {i}  t = {clip.times[i]:.2f} s" for i in pick]))
-    lv = T.default_landmark_vertices(face)
+    lv = P.default_landmark_vertices(face)
     uv = truth_2d(camera, clip.skin, lv, poses)
     write_truth(folder / "truth", built.model, face, clip, lv, uv, poses)
     write_json(folder / "camera.json", camera_to_json(camera))
     # The model's neutral face (the rest state under gravity, frame 0 without expression): the
     # "known model" a tracker starts from, as a real user's neutral scan would be.
-    from facejax.mesh import save_mesh
 
     save_mesh(clip.skin[0], face.faces, folder / NEUTRAL_MESH)
     io.write_clip_json(folder / "clip.json", io.clip_metadata(
@@ -325,27 +197,11 @@ def write_clip_folder(folder: Path, built, clip, spec: dict, fps: float, size, p
     return summary
 
 
-def simulate_clip(built, timeline, fps: float, duration: float, on_chunk=None):
-    """The rollout of ``timeline`` on ``built.model`` (implicit Euler at the frame step)."""
-    from facejax.face.simulation import rollout_timeline
-
-    try:
-        return rollout_timeline(built.model, timeline, fps, duration, "implicit",
-                                on_chunk=on_chunk)
-    except (RuntimeError, ValueError) as err:
-        from facejax.app.outputs import diverged
-
-        raise diverged(err) from None
-
-
 # ----------------------------------------------------------------------------- command
 
 
 def _validate(args):
     """Every check that needs no simulation: (spec, timeline, fps, duration, light)."""
-    from facejax.app.commands.face import face_spec
-    from facejax.face.expressions import load_timeline
-
     spec = face_spec(args)
     w, h = args.size
     if not (64 <= w <= 4096 and 64 <= h <= 4096):
@@ -378,22 +234,16 @@ def _validate(args):
     nframe = int(round(duration * fps))
     if nframe < 1:
         raise FacejaxError(f"--duration {duration:g} s at {fps:g} fps gives no frame")
-    if nframe > 100_000:
-        raise FacejaxError(f"--duration {duration:g} s at {fps:g} fps gives {nframe} frames "
-                           "(at most 100000)")
+    if nframe > MAX_FRAMES:
+        raise FacejaxError(f"--duration {duration:g} s at {fps:g} fps gives {nframe} frames; "
+                           f"at most {MAX_FRAMES} are simulated")
     return spec, tl, fps, duration, light
 
 
 def cmd_synth(args) -> int:
-    from rich.console import Console
-
-    from facejax.app.commands.face import build
-    from facejax.app.outputs import check_out, progress
-    from facejax.atomic import atomic_path
-
     spec, tl, fps, duration, light = _validate(args)
     out = Path(args.out)
-    check_out(out, args.force)
+    check_out(out, "synth", args.force)
     console = Console(stderr=True)
     t0 = time.perf_counter()
     timings = {}
@@ -405,11 +255,12 @@ def cmd_synth(args) -> int:
         nframe = int(round(duration * fps))
         task = prog.add_task(f"rollout, {nframe} frames", total=nframe)
         t = time.perf_counter()
-        clip = simulate_clip(b, tl, fps, duration, on_chunk=lambda n: prog.advance(task, n))
+        clip = simulate_clip(b.model, tl, fps, duration,
+                             on_chunk=lambda n: prog.advance(task, n))
         timings["rollout_s"] = time.perf_counter() - t
         poses = head_motion(args.head_motion, args.head_amplitude, clip.times, args.seed,
                             duration)
-        with atomic_path(out) as tmp:
+        with results_folder(out, "synth", args.force) as tmp:
             task = prog.add_task("rendering", total=len(clip.times))
             summary = write_clip_folder(
                 tmp, b, clip, spec, fps, args.size, poses, light, args.noise, args.seed,
@@ -425,7 +276,6 @@ def cmd_synth(args) -> int:
             timings["total_s"] = time.perf_counter() - t0
             summary["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
             summary["realtime_factor"] = summary["simulated_s"] / max(timings["rollout_s"], 1e-9)
-            from facejax.atomic import write_json
 
             write_json(tmp / "summary.json", summary)
     console.print(f"{len(clip.times)} frames ({args.size[0]}x{args.size[1]}, {fps:g} fps), head "

@@ -34,21 +34,34 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
 import math
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
+import trimesh
+from rich.console import Console
+from rich.table import Table
 
-from facejax.app.outputs import (
-    NullProgress,
-    check_out,
-    integer_arg,
-    number_arg,
-    positive_integer,
-    progress,
-)
+from facejax import __version__
+from facejax.app.args import face_spec, integer_arg, number_arg, out_path, positive_integer
+from facejax.app.outputs import check_out, results_folder
+from facejax.app.progress import NullProgress, progress
+from facejax.atomic import write_json
 from facejax.errors import FacejaxError
+from facejax.face.build import build, face_mesh, reduced_basis
+from facejax.plotting import pyplot
+from facejax.render.camera import camera_to_json
+from facejax.vision import init as VI
+from facejax.vision import points as P
+from facejax.vision import track as T
+from facejax.vision import tracks_io as io
+from facejax.vision.headpose import track_head_pose
+from facejax.vision.imported import tracks_from_table
+from facejax.vision.shape import shape_model
+from facejax.vision.video import iter_video, probe_video, video_fps, write_video
 
 DEFAULT_OUT = "results/track"
 DEFAULT_FOV = 30.0
@@ -69,7 +82,7 @@ def register(subparsers) -> None:
                     "templates, solve the head pose per frame, and write features.csv, "
                     "head_pose.csv, features.json, overlay.mp4 and confidence.png into --out.")
     p.add_argument("video", metavar="VIDEO", help="the video file (any format OpenCV reads)")
-    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+    p.add_argument("--out", type=out_path, default=DEFAULT_OUT, metavar="DIR",
                    help=f"results folder (default {DEFAULT_OUT})")
     p.add_argument("--force", action="store_true",
                    help="replace --out even if it is not an earlier facejax results folder")
@@ -115,6 +128,32 @@ def register(subparsers) -> None:
     p.set_defaults(handler=cmd_track)
 
 
+@dataclasses.dataclass(frozen=True)
+class TrackOptions:
+    """The options of ``facejax track`` (its flags, with their defaults), for callers other
+    than the command line (``facejax fit VIDEO``, ``facejax run``'s track kind)."""
+
+    video: str
+    camera: str | None = None
+    clip: str | None = None
+    landmark_model: str | None = None
+    landmarks: str | None = None
+    import_tracks: str | None = None
+    correspondence: str | None = None
+    fov: float = DEFAULT_FOV
+    level: int | None = None
+    mesh: str | None = None
+    landmarks_3d: str | None = None
+    units: str | None = None
+    skin_points: int = 80
+    window: int = 21
+    no_shape_prior: bool = False
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> TrackOptions:
+        return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
+
+
 # ----------------------------------------------------------------------------- inputs
 
 
@@ -127,9 +166,20 @@ def _file(opt: str, path) -> Path:
     return p
 
 
-def _face_spec(args, clip) -> dict:
-    from facejax.app.commands.face import face_spec
+MAX_VIDEO_PX = 8192
 
+
+def check_video(video: Path) -> tuple[int, int, float, int | None]:
+    """``(width, height, fps, frames)`` of a readable video of a size facejax tracks, else a
+    one-line error (before any model is built)."""
+    w, h, fps, n = probe_video(video)
+    if not (32 <= w <= MAX_VIDEO_PX and 32 <= h <= MAX_VIDEO_PX):
+        raise FacejaxError(f"{video}: frames of {w}x{h} pixels; expected 32-{MAX_VIDEO_PX} on "
+                           "each side")
+    return w, h, fps, n
+
+
+def _face_spec(args, clip) -> dict:
     if args.mesh is not None and args.landmarks_3d is None:
         raise FacejaxError("--mesh needs --landmarks-3d (its landmark JSON)")
     if args.landmarks_3d is not None and args.mesh is None:
@@ -149,15 +199,10 @@ def _face_spec(args, clip) -> dict:
     return face_spec(ns)
 
 
-def _inputs(args):
+def check_inputs(args: TrackOptions):
     """Validated inputs: video path, clip meta, camera (+ source), face spec, init mode."""
-    from facejax.vision import tracks_io as io
-
     video = Path(args.video)
-    if not video.exists():
-        raise FacejaxError(f"{video}: no such video file")
-    if video.is_dir():
-        raise FacejaxError(f"{video}: is a directory, expected a video file")
+    check_video(video)
     modes = [m for m, v in (("--import-tracks", args.import_tracks),
                             ("--landmarks", args.landmarks),
                             ("--landmark-model", args.landmark_model)) if v is not None]
@@ -195,8 +240,6 @@ def _inputs(args):
 
 
 def _frame_count(video: Path) -> int | None:
-    import cv2
-
     cap = cv2.VideoCapture(str(video))
     try:
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
@@ -213,7 +256,6 @@ def _neutral_face(face, path: Path):
     the rest state under gravity) when the clip folder has one, else unchanged."""
     if not path.is_file():
         return face
-    import trimesh
 
     try:
         mesh = trimesh.load(path, process=False, force="mesh")
@@ -227,45 +269,35 @@ def _neutral_face(face, path: Path):
 
 
 def cmd_track(args) -> int:
-    from rich.console import Console
 
-    from facejax.atomic import atomic_path
-
-    inputs = _inputs(args)
+    opts = TrackOptions.from_args(args)
+    inputs = check_inputs(opts)
     out = Path(args.out)
-    check_out(out, args.force)
+    check_out(out, "track", args.force)
     console = Console(stderr=True)
-    with progress(console) as prog, atomic_path(out) as tmp:
-        tmp.mkdir(parents=True)
-        meta = track_into(tmp, args, inputs, prog)
+    with progress(console) as prog, results_folder(out, "track", args.force) as tmp:
+        meta = track_into(tmp, opts, inputs, prog)
     console.print(_summary_table(meta))
     print(f"results: {out}")
     return 0
 
 
-def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dict:
-    """Track ``args.video`` (the options of ``facejax track`` as a namespace) and write the
+def track_into(folder: Path, args: TrackOptions, inputs=None, prog=None, settings=None) -> dict:
+    """Track ``args.video`` (the :class:`TrackOptions` of ``facejax track``) and write the
     results files into ``folder`` (which must exist); returns the ``features.json`` dict.
     ``settings``: the :class:`~facejax.vision.track.TrackerSettings` (default: the tracker's,
-    with ``args.window``); ``inputs``: :func:`_inputs` of ``args`` (computed when None);
+    with ``args.window``); ``inputs``: :func:`check_inputs` of ``args`` (computed when None);
     ``prog``: a rich ``Progress`` for the stages (none when None)."""
-    from facejax.app.commands.face import load_spec
-    from facejax.render.camera import camera_to_json
-    from facejax.vision import track as T
-    from facejax.vision import tracks_io as io
-    from facejax.vision.headpose import track_head_pose
-    from facejax.vision.video import iter_video, video_fps
-
     prog = NullProgress() if prog is None else prog
     t_start = time.perf_counter()
-    video, clip, clip_path, camera, cam_source, spec, mode = inputs or _inputs(args)
+    video, clip, clip_path, camera, cam_source, spec, mode = inputs or check_inputs(args)
     tmp = Path(folder)
     timings: dict[str, float] = {}
-    settings = T.TrackerSettings(window=args.window) if settings is None else settings
+    settings = T.TrackerSettings(window_size=args.window) if settings is None else settings
 
     task = prog.add_task("loading the face model", total=None)
     t = time.perf_counter()
-    face = load_spec(spec)
+    face = face_mesh(spec)
     if clip is not None:
         face = _neutral_face(face, clip_path.parent / "face_neutral.ply")
         lv = clip.landmark_vertices
@@ -274,7 +306,7 @@ def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dic
                                f"the face has {face.nvert} vertices (pass the clip's --level "
                                "or --mesh)")
     else:
-        lv = T.default_landmark_vertices(face, args.skin_points) if args.skin_points else \
+        lv = P.default_landmark_vertices(face, args.skin_points) if args.skin_points else \
             face.ibug68
     timings["face_s"] = time.perf_counter() - t
     prog.update(task, total=1, completed=1)
@@ -288,7 +320,7 @@ def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dic
                            f"{video} is {w}x{h}")
     if fps <= 0 and clip is not None:
         fps = clip.fps
-    cam = camera if camera is not None else T.nominal_camera(w, h, args.fov)
+    cam = camera if camera is not None else P.nominal_camera(w, h, args.fov)
     if camera is not None and (camera.width, camera.height) != (w, h):
         raise FacejaxError(f"{cam_source}: the camera is for {camera.width}x{camera.height} "
                            f"images but {video} is {w}x{h}")
@@ -302,20 +334,20 @@ def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dic
     else:
         if mode == "camera":
             pose0 = None if clip is None else clip.head_pose0
-            points = T.init_from_camera(frame0, face, cam, lv, pose0, settings)
+            points = VI.init_from_camera(frame0, face, cam, lv, pose0, settings)
         elif mode == "--landmarks":
             uv68 = io.read_landmarks_2d(args.landmarks)
-            points = T.init_from_landmarks(frame0, uv68, face, cam, lv, settings,
-                                           source=str(args.landmarks))
+            points = VI.init_from_landmarks(frame0, uv68, face, cam, lv, settings,
+                                            source=str(args.landmarks))
         elif mode == "--landmark-model":
-            points = T.init_from_facemark(frame0, args.landmark_model, face, cam, lv,
-                                          settings=settings, source=str(video))
+            points = VI.init_from_facemark(frame0, args.landmark_model, face, cam, lv,
+                                           settings=settings, source=str(video))
         else:
-            points = T.init_from_box(frame0, face, cam, lv, settings=settings,
-                                     source=str(video))
+            points = VI.init_from_box(frame0, face, cam, lv, settings=settings,
+                                      source=str(video))
         timings["init_s"] = time.perf_counter() - t
         prog.update(task, total=1, completed=1)
-        geometry = T.face_geometry(face, points.ids, points.vertices, cam,
+        geometry = P.face_geometry(face, points.ids, points.vertices, cam,
                                    camera_known=camera is not None)
         if not args.no_shape_prior:
             t = time.perf_counter()
@@ -336,7 +368,7 @@ def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dic
         timings["import_s"] = time.perf_counter() - t
         prog.update(task, total=1, completed=1)
         task = prog.add_task("head pose", total=tracks.nframe)
-        geometry = T.face_geometry(face, tracks.ids, tracks.vertices, cam,
+        geometry = P.face_geometry(face, tracks.ids, tracks.vertices, cam,
                                    camera_known=camera is not None)
         poses, rms = track_head_pose(tracks.uv, geometry.points, cam, tracks.confidence,
                                      geometry.rigid, progress=lambda: prog.advance(task))
@@ -382,7 +414,6 @@ def track_into(folder: Path, args, inputs=None, prog=None, settings=None) -> dic
         "files": ["config.json", "confidence.png", "features.csv", "features.json",
                   "head_pose.csv", "overlay.mp4"],
     }
-    from facejax.atomic import write_json
 
     write_json(tmp / "features.json", meta)
     write_json(tmp / "config.json", _config(args, spec, mode, cam_desc, settings))
@@ -395,17 +426,15 @@ def _shape_prior(spec: dict, points, prog):
     """The face model's shape space at the tracked points (:mod:`facejax.vision.shape`).
     The generic face's comes from its level-0 model at every level (interpolated on the skin:
     one cached basis serves them all); an imported face's from its own model."""
-    from facejax.app.commands.face import build_with_basis
-    from facejax.vision.shape import shape_model
-
-    b, rb = build_with_basis({"level": 0} if "level" in spec else spec, prog)
+    b = build({"level": 0} if "level" in spec else spec)
+    task = prog.add_task("reduced basis of the shape prior (cached after the first run)",
+                         total=None)
+    rb = reduced_basis(b, lambda: prog.advance(task))
+    prog.update(task, total=1, completed=1)
     return shape_model(b.face.faces, b.model, rb, points)
 
 
 def _import(args, face, w, h, fps, nframe):
-    from facejax.vision import track as T
-    from facejax.vision import tracks_io as io
-
     table = io.read_tracks(args.import_tracks)
     vmap = None
     if args.correspondence is not None:
@@ -413,12 +442,10 @@ def _import(args, face, w, h, fps, nframe):
     if nframe is not None and table.nframe > nframe + 1:
         raise FacejaxError(f"{args.import_tracks}: has frames up to {table.nframe - 1}, but the "
                            f"video has {nframe} frames")
-    return T.tracks_from_table(table, face, vmap, w, h, fps, nframe)
+    return tracks_from_table(table, face, vmap, w, h, fps, nframe)
 
 
 def _jsonable(d):
-    import numpy as np
-
     if isinstance(d, dict):
         return {str(k): _jsonable(v) for k, v in d.items()}
     if isinstance(d, list | tuple):
@@ -433,10 +460,8 @@ def _jsonable(d):
 
 
 def _summary(tracks, settings) -> dict:
-    import numpy as np
-
     c = tracks.confidence
-    thr = settings.lost_confidence
+    thr = settings.min_confidence
     ok = c >= thr
     pose = tracks.head_pose
     solved = np.isfinite(pose).all(1) if pose is not None else np.zeros(tracks.nframe, bool)
@@ -459,10 +484,6 @@ def _summary(tracks, settings) -> dict:
 
 
 def _config(args, spec, mode, cam_desc, settings) -> dict:
-    import datetime
-
-    from facejax import __version__
-
     return {
         "command": "facejax track",
         "video": str(args.video),
@@ -488,8 +509,6 @@ def _config(args, spec, mode, cam_desc, settings) -> dict:
 
 def confidence_colors(conf):
     """(n, 3) uint8 RGB for confidences in [0, 1]: red (0) → yellow (0.5) → green (1)."""
-    import numpy as np
-
     c = np.clip(np.asarray(conf, float), 0, 1)
     r = np.where(c < 0.5, 1.0, 2.0 * (1.0 - c))
     g = np.where(c < 0.5, 2.0 * c, 1.0)
@@ -498,9 +517,6 @@ def confidence_colors(conf):
 
 def overlay_frame(frame, uv, conf, text: str | None = None, radius: int = 2):
     """A copy of ``frame`` with points ``uv`` (n, 2) coloured by confidence ``conf`` (n,)."""
-    import cv2
-    import numpy as np
-
     img = np.ascontiguousarray(np.array(frame, dtype=np.uint8, copy=True))
     col = confidence_colors(conf)
     ok = np.isfinite(uv).all(1)
@@ -517,11 +533,7 @@ def overlay_frame(frame, uv, conf, text: str | None = None, radius: int = 2):
 
 
 def _write_overlay(path: Path, video: Path, tracks, fps: float, tick) -> None:
-    import numpy as np
-
-    from facejax.vision.video import iter_video, write_video
-
-    thr = tracks.settings.get("lost_confidence", 0.2) if tracks.settings else 0.2
+    thr = tracks.settings.get("min_confidence", 0.2) if tracks.settings else 0.2
     pose = tracks.head_pose
 
     def frames():
@@ -540,11 +552,7 @@ def _write_overlay(path: Path, video: Path, tracks, fps: float, tick) -> None:
 
 
 def _plot_confidence(path: Path, tracks, settings, video) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
+    plt = pyplot()
 
     c = tracks.confidence
     T = tracks.nframe
@@ -561,7 +569,7 @@ def _plot_confidence(path: Path, tracks, settings, video) -> None:
     colors = plt.get_cmap("tab10")
     for j, (label, m) in enumerate(groups):
         ax.plot(t, c[:, m].mean(1), lw=1.6, color=colors(j), label=label)
-    thr = settings.lost_confidence
+    thr = settings.min_confidence
     ax.plot(t, (c >= thr).mean(1), "k--", lw=1.4,
             label=f"fraction tracked (confidence >= {thr:g})")
     ax.set_ylim(-0.02, 1.05)
@@ -587,8 +595,6 @@ def _plot_confidence(path: Path, tracks, settings, video) -> None:
 
 
 def _summary_table(meta: dict):
-    from rich.table import Table
-
     s = meta["summary"]
     t = Table(title=f"facejax track: {Path(meta['video']).name}", show_header=False)
     t.add_column(style="bold")

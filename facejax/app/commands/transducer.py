@@ -6,7 +6,7 @@
 The ``[transducer]`` section of the config holds the keys (network, optimiser, sampler,
 samples, pose range, noise; ``dataset`` trains on an existing file); ``face``, ``tissue``,
 ``muscles`` and ``camera`` give the observer. An interrupted generation resumes when the same
-command runs again. The folder layout: :mod:`facejax.app.transducer_train`. Importing this
+command runs again. The folder layout: :mod:`facejax.transducer.pipeline`. Importing this
 module also registers the ``train`` and ``compare`` kinds of ``facejax run``.
 """
 
@@ -14,12 +14,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from facejax.errors import FacejaxError
+from rich.console import Console
+
+from facejax.app.args import out_path, positive_integer
+from facejax.app.outputs import check_out, check_out_file, results_folder
+from facejax.app.progress import progress
+from facejax.config import load_config, parse_override
+from facejax.transducer.data import save_dataset
+from facejax.transducer.pipeline import build_observer, generate, generator_of, train_into
 
 
 def register(subparsers) -> None:
-    from facejax.app.outputs import positive_integer
-
     p = subparsers.add_parser(
         "transducer", help="the learned baseline: train an MLP from features to controls",
         description="Train the neural-network transducer (features -> muscle controls) on "
@@ -38,7 +43,8 @@ def register(subparsers) -> None:
                                    "transducer.dataset), train the MLP with Adam and early "
                                    "stopping, and write a transducer folder.")
     common(t)
-    t.add_argument("--out", metavar="DIR", required=True, help="the transducer folder to write")
+    t.add_argument("--out", type=out_path, metavar="DIR", required=True,
+                   help="the transducer folder to write")
     t.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a facejax results folder")
     t.set_defaults(handler=cmd_train)
@@ -48,32 +54,25 @@ def register(subparsers) -> None:
                                    "features through the simulator; write DATA.npz and "
                                    "DATA.json. Interrupted, it resumes when run again.")
     common(g)
-    g.add_argument("--out", metavar="DATA.npz", required=True, help="the dataset file")
+    g.add_argument("--out", type=out_path, metavar="DATA.npz", required=True,
+                   help="the dataset file")
     g.add_argument("--samples", type=positive_integer("--samples"), default=None,
                    help="samples to generate (default transducer.samples)")
     g.set_defaults(handler=cmd_generate)
 
 
 def _config(args):
-    from facejax.config import load_config, parse_override
-
     overrides = dict(parse_override(text) for text in args.set)
     return load_config(args.config, overrides, overrides_source=f"{args.config} --set")
 
 
 def cmd_train(args) -> int:
-    from rich.console import Console
-
-    from facejax.app.outputs import check_out, progress
-    from facejax.app.transducer_train import train_into
-    from facejax.atomic import atomic_path
-
     cfg = _config(args)
     out = Path(args.out)
-    check_out(out, args.force or cfg.output.force)
+    force = args.force or cfg.output.force
+    check_out(out, "transducer train", force)
     console = Console(stderr=True)
-    with progress(console) as prog, atomic_path(out) as tmp:
-        tmp.mkdir(parents=True)
+    with progress(console) as prog, results_folder(out, "transducer train", force) as tmp:
         m = train_into(tmp, cfg, prog, str(args.config))
     console.print(f"validation RMSE (muscle activations): {m['val_rmse_muscles']:.4f}; best "
                   f"epoch {m['best_epoch']} of {m['epochs_run']}; "
@@ -83,18 +82,9 @@ def cmd_train(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from rich.console import Console
-
-    from facejax.app.outputs import progress
-    from facejax.app.transducer_train import build_observer, generate, generator_of
-    from facejax.transducer.data import save_dataset
-
     cfg = _config(args)
     out = Path(args.out)
-    if out.suffix != ".npz":
-        raise FacejaxError(f"--out {out}: expected a .npz file name")
-    if out.is_dir():
-        raise FacejaxError(f"--out {out} is a folder; give a .npz file name")
+    check_out_file(out, ".npz")
     changes = {} if args.samples is None else {"samples": args.samples}
     console = Console(stderr=True)
     with progress(console) as prog:
@@ -107,32 +97,3 @@ def cmd_generate(args) -> int:
                   f"{ds.meta['seconds']:.0f} s")
     print(f"dataset: {out}")
     return 0
-
-
-def _register_kinds() -> None:
-    try:
-        from facejax.app.experiments import register_kind
-    except ImportError:  # no runner in this checkout
-        return
-
-    def kind_train(cfg, out, progress) -> dict:
-        """Train a transducer as ``facejax transducer train`` (the [transducer] section; face,
-        tissue, muscles, camera). Files: the transducer folder's (transducer.eqx/.json,
-        dataset.npz/.json, history.csv, training_curve.png, summary.json)."""
-        from facejax.app.transducer_train import train_into
-
-        return train_into(out, cfg, progress)
-
-    def kind_compare(cfg, out, progress) -> dict:
-        """Transducer vs gradient vs hybrid fitting on in- and out-of-distribution clips
-        (facejax.app.transducer_compare). Files: comparison.csv, comparison.md, comparison.png,
-        the trained transducer in transducer/."""
-        from facejax.app.transducer_compare import compare_into
-
-        return compare_into(out, cfg, progress)
-
-    register_kind("train", kind_train)
-    register_kind("compare", kind_compare)
-
-
-_register_kinds()

@@ -27,43 +27,47 @@ from pathlib import Path
 
 import numpy as np
 
+from facejax.atomic import write_json, write_text
+from facejax.config import config_to_dict, dump_toml
 from facejax.errors import FacejaxError
+from facejax.face.build import build_from_config, reduced_basis
+from facejax.face.reduced import cache_dir, snapshot_count
+from facejax.fit.observe import FIT_CONTROLS, fit_bounds, make_observer
+from facejax.render.camera import camera_from_config
+from facejax.transducer.data import (
+    GeneratorConfig,
+    generate_dataset,
+    load_dataset,
+    observer_identity,
+    save_dataset,
+)
+from facejax.transducer.model import predict, save_transducer
+from facejax.transducer.train import TrainSettings, plot_history, train_transducer
+from facejax.vision.points import default_landmark_vertices
 
 SKIN_POINTS = 80  # skin points beyond the 68 landmarks (default_landmark_vertices)
 
 
-def build_observer(cfg, progress=None, face=None, description: str = "transducer"):
+def build_observer(cfg, progress=None, description: str = "transducer"):
     """``(built, observer)`` of ``cfg``: the face/tissue/muscles sections' model, its reduced
     basis (cached on disk; building it the first time takes minutes on level 0), the camera of
     the camera section, and the 68 iBUG + 98 skin feature points (80 spread, 18 on muscles)."""
-    import jax.numpy as jnp
-
-    from facejax.app.experiments import build_face
-    from facejax.face.reduced import load_or_build_basis, snapshot_count
-    from facejax.fit.observe import Observer
-    from facejax.vision.track import default_landmark_vertices
-
     task = progress.add_task(f"{description}: building the face", total=1) \
         if progress is not None else None
-    b, _ = build_face(cfg)
+    b = build_from_config(cfg)
     if task is not None:
         progress.advance(task)
         task = progress.add_task(f"{description}: reduced basis (cached after the first run)",
                                  total=snapshot_count(b.model))
-    tick = (lambda: progress.advance(task)) if task is not None else None
-    rb = load_or_build_basis(b.model, on_snapshot=tick)
+    rb = reduced_basis(b, (lambda: progress.advance(task)) if task is not None else None)
     if task is not None:
         progress.update(task, completed=snapshot_count(b.model))
     verts = default_landmark_vertices(b.face, SKIN_POINTS)
-    obs = Observer(b.model, rb, cfg.camera.camera(), jnp.asarray(verts))
-    return b, obs
+    return b, make_observer(b.model, rb, camera_from_config(cfg.camera), verts, b.face.nvert)
 
 
 def chunk_folder(gen, obs) -> Path:
     """Where the chunks of ``gen`` through ``obs`` are kept until the dataset is complete."""
-    from facejax.face.reduced import cache_dir
-    from facejax.transducer.data import observer_identity
-
     stamp = json.dumps({"generator": gen.as_dict(), "observer": observer_identity(obs)},
                        sort_keys=True)
     return cache_dir() / "transducer-chunks" / hashlib.sha256(stamp.encode()).hexdigest()[:20]
@@ -72,8 +76,6 @@ def chunk_folder(gen, obs) -> Path:
 def generate(obs, gen, progress=None, description: str = "generating"):
     """:func:`facejax.transducer.generate_dataset` with the resumable cache chunk folder
     (removed once the dataset is complete)."""
-    from facejax.transducer.data import generate_dataset
-
     folder = chunk_folder(gen, obs)
     ds = generate_dataset(obs, gen, folder, progress=progress, description=description)
     shutil.rmtree(folder, ignore_errors=True)
@@ -81,16 +83,12 @@ def generate(obs, gen, progress=None, description: str = "generating"):
 
 
 def generator_of(cfg, **changes):
-    from facejax.transducer.data import GeneratorConfig
-
     return GeneratorConfig.from_config(cfg.transducer, **changes)
 
 
 def dataset_for(cfg, obs, progress=None, source: str = "config"):
     """``(dataset, generated)``: ``transducer.dataset`` when set (checked against the
     observer), else a new one from the ``[transducer]`` generator keys."""
-    from facejax.transducer.data import load_dataset, observer_identity
-
     path = cfg.transducer.dataset
     if path is None:
         return generate(obs, generator_of(cfg), progress), True
@@ -118,9 +116,6 @@ def _history_csv(res) -> str:
 def validation_errors(tr, obs, ds, index) -> dict:
     """RMSE per control (control units) and overall (muscles; all controls / range) on rows
     ``index`` of ``ds``, for the noisy and the clean features."""
-    from facejax.fit.observe import FIT_CONTROLS, fit_bounds
-    from facejax.transducer.model import predict
-
     lo, hi = fit_bounds()
     sub = ds.subset(index)
     out = {}
@@ -138,12 +133,6 @@ def validation_errors(tr, obs, ds, index) -> dict:
 def train_into(out: Path, cfg, progress=None, source: str = "config") -> dict:
     """Generate (or read) the data, train, and write a training folder into the existing
     folder ``out`` (see the module docstring). Returns the metrics."""
-    from facejax.atomic import write_json, write_text
-    from facejax.config import config_to_dict, dump_toml
-    from facejax.transducer.data import save_dataset
-    from facejax.transducer.model import save_transducer
-    from facejax.transducer.train import TrainSettings, plot_history, train_transducer
-
     timings = {}
     t = time.perf_counter()
     settings = TrainSettings.from_config(cfg.transducer)

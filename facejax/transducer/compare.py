@@ -34,11 +34,32 @@ import io
 import time
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
+from facejax.atomic import atomic_path, write_json, write_text
+from facejax.config.choices import COMPARE_CONDITIONS, COMPARE_METHODS, FIT_METHODS
 from facejax.errors import FacejaxError
+from facejax.face.build import MuscleParams, build, face_mesh
+from facejax.face.reduced import with_stiffness
+from facejax.fit.frame import FitSettings, fit_frames
+from facejax.fit.observe import Observer, fit_bounds
+from facejax.plotting import pyplot
+from facejax.tissue.lattice import TissueParams
+from facejax.transducer.data import GeneratorConfig, generate_dataset
+from facejax.transducer.features import neutral_jit
+from facejax.transducer.model import check_points, load_transducer, predict
+from facejax.transducer.pipeline import build_observer, train_into
+from facejax.transducer.sampling import sample_controls, sample_poses
+from facejax.transducer.solve import (
+    BFGSSolver,
+    neutral_stiffness_inv,
+    observe_clips,
+    points_batch,
+    project_batch,
+)
 
-CONDITIONS = ("in_distribution", "unseen_au_pairs", "other_face", "wide_pose", "more_noise")
+CONDITIONS = COMPARE_CONDITIONS
 OOD = CONDITIONS[1:]
 FACE_SCALE = (1.08, 0.93, 1.0)
 WIDE_POSE_FACTOR = 2.5
@@ -57,19 +78,24 @@ class CompareSettings:
     samples: int = 48
     steps: int = 3
     conditions: tuple[str, ...] = CONDITIONS
-    methods: tuple[str, ...] = ("transducer", "gradient", "hybrid")
+    methods: tuple[str, ...] = COMPARE_METHODS
 
     def __post_init__(self):
         bad = [c for c in self.conditions if c not in CONDITIONS]
         if bad:
             raise FacejaxError(f"compare: unknown condition {bad[0]!r}; expected "
                                f"{', '.join(CONDITIONS)}")
-        badm = [m for m in self.methods if m not in ("transducer", "gradient", "hybrid")]
+        badm = [m for m in self.methods if m not in FIT_METHODS]
         if badm:
             raise FacejaxError(f"compare: unknown method {badm[0]!r}; expected transducer, "
                                "gradient, hybrid")
         if self.frames < 1 or self.clips < 1 or self.samples < 0 or self.steps < 1:
             raise FacejaxError("compare: frames, clips and steps must be >= 1, samples >= 0")
+
+    @classmethod
+    def from_config(cls, compare) -> CompareSettings:
+        """From the ``[compare]`` section (:class:`facejax.config.CompareConfig`)."""
+        return cls(**{f.name: getattr(compare, f.name) for f in dataclasses.fields(cls)})
 
 
 # ----------------------------------------------------------------------------- test data
@@ -79,23 +105,13 @@ def scaled_observer(cfg, obs, scale=FACE_SCALE):
     """The observer of the config's face scaled by ``scale`` (x, y, z) about the hinge-axis
     midpoint: same topology and feature vertices, its own lattice and muscles, and the
     generic basis mapped by the same scaling (re-orthonormalised) around its own rest state."""
-    import jax.numpy as jnp
-
-    import facejax.face.reduced as R
-    from facejax.app.commands.face import load_spec
-    from facejax.face.model import build_face_model
-    from facejax.fit.observe import Observer
-    from facejax.tissue.lattice import build_lattice
-
     S = np.asarray(scale, float)
-    face = load_spec(cfg.face.spec())
+    face = face_mesh(cfg.face.spec())
     face = dataclasses.replace(face, vertices=face.vertices * S, hinge=face.hinge * S,
                                name=f"{face.name} scaled {tuple(scale)}")
-    params = cfg.tissue.params()
-    m = cfg.muscles
     dtype = np.asarray(obs.basis.origin).dtype
-    model = build_face_model(face, params, lattice=build_lattice(face, params), dtype=dtype,
-                             fmax_scale=m.fmax_scale, tau_activation=(m.tau_act, m.tau_deact))
+    model = build(face, TissueParams.from_config(cfg.tissue),
+                  MuscleParams.from_config(cfg.muscles), dtype).model
     rb = obs.basis
     sag = (np.asarray(rb.origin) - np.asarray(obs.model.rest)) * S
     origin = jnp.asarray(np.asarray(model.rest) + sag, dtype)
@@ -103,18 +119,12 @@ def scaled_observer(cfg, obs, scale=FACE_SCALE):
     modes = (np.asarray(rb.basis, np.float64) * S[None, :, None]).reshape(-1, r)
     qm, _ = np.linalg.qr(modes)
     basis = jnp.asarray(qm.reshape(model.nfree, 3, r), dtype)
-    singular = jnp.asarray(rb.singular, dtype)
-    if hasattr(R, "with_stiffness"):
-        rb2 = R.with_stiffness(model, origin, basis, singular)
-    else:
-        rb2 = R.ReducedBasis(origin, basis, singular)
+    rb2 = with_stiffness(model, origin, basis, jnp.asarray(rb.singular, dtype))
     return Observer(model, rb2, obs.camera, obs.vertices), face
 
 
 def condition_generator(cfg, condition: str, index: int):
     """The :class:`~facejax.transducer.data.GeneratorConfig` of a condition's frames."""
-    from facejax.transducer.data import GeneratorConfig
-
     t = cfg.transducer
     g = GeneratorConfig(samples=1, sampler=t.sampler, pose_range_deg=t.pose_range_deg,
                         feature_noise_px=t.feature_noise_px,
@@ -133,11 +143,6 @@ def make_clips(obs, gen, nclip: int, nframe: int, steps: int):
     """``(u (N, NFIT), pose (N, 6), uv (N, n, 2), uv_clean)``: ``nclip`` clips of ``nframe``
     frames through keyframes of ``gen``'s sampler and pose range (linear in controls and pose,
     ``steps`` frames per segment), features by the warm-started BFGS equilibrium."""
-    import jax.numpy as jnp
-
-    from facejax.transducer.sampling import sample_controls, sample_poses
-    from facejax.transducer.solve import BFGSSolver, neutral_stiffness_inv, observe_clips
-
     nkey = -(-nframe // steps) + 1
     rng = np.random.default_rng([gen.seed, 11])
     key_u = sample_controls(rng, nclip * nkey, gen.sampler).reshape(nclip, nkey, -1)
@@ -159,15 +164,6 @@ def make_clips(obs, gen, nclip: int, nframe: int, steps: int):
 def reobserve(obs, u, pose) -> np.ndarray:
     """(N, n, 2) px features of controls ``u`` (N, NFIT) at poses ``pose`` (N, 6), by the
     accurate BFGS equilibrium (the same for every method's answer)."""
-    import jax.numpy as jnp
-
-    from facejax.transducer.solve import (
-        BFGSSolver,
-        neutral_stiffness_inv,
-        points_batch,
-        project_batch,
-    )
-
     dtype = np.asarray(obs.basis.origin).dtype
     kinv = neutral_stiffness_inv(obs)
     pts, _, _ = points_batch(obs, kinv, jnp.asarray(u, dtype), BFGSSolver(60, 1e-7))
@@ -175,8 +171,6 @@ def reobserve(obs, u, pose) -> np.ndarray:
 
 
 def scores(obs, u_true, u, pose, uv_obs) -> dict:
-    from facejax.fit.observe import fit_bounds
-
     lo, hi = fit_bounds()
     err = np.asarray(u) - u_true
     res = np.linalg.norm(reobserve(obs, u, pose) - uv_obs, axis=-1).mean(-1)
@@ -190,9 +184,6 @@ def scores(obs, u_true, u, pose, uv_obs) -> dict:
 
 def run_transducer(tr, obs, uv, pose):
     """``(u, seconds per frame)``: batch prediction, timed after one warm-up call."""
-    from facejax.transducer.features import neutral_jit
-    from facejax.transducer.model import predict
-
     ref = neutral_jit(obs)
     predict(tr, obs, uv, pose, ref=ref)
     t = time.perf_counter()
@@ -202,9 +193,6 @@ def run_transducer(tr, obs, uv, pose):
 
 def transducer_latency(tr, obs, uv, pose, repeat: int = 5) -> float:
     """Seconds for one frame alone (the median of ``repeat``), compilation excluded."""
-    from facejax.transducer.features import neutral_jit
-    from facejax.transducer.model import predict
-
     ref = neutral_jit(obs)
     predict(tr, obs, uv[:1], pose[:1], ref=ref)
     ts = []
@@ -217,8 +205,6 @@ def transducer_latency(tr, obs, uv, pose, repeat: int = 5) -> float:
 
 def run_gradient(obs, uv, pose, settings, u0=None):
     """``(u, pose, seconds per frame, converged share, iterations)`` of fit_frames."""
-    from facejax.fit.frame import fit_frames
-
     ff = fit_frames(obs, uv, np.ones(uv.shape[:2]), pose, settings=settings, u0=u0)
     sec = np.asarray(ff.seconds, float)
     return (np.asarray(ff.u), np.asarray(ff.pose), float(np.mean(sec)),
@@ -230,9 +216,6 @@ def run_gradient(obs, uv, pose, settings, u0=None):
 
 def trained_transducer(cfg, obs, out: Path, progress):
     """``fit.transducer`` when set, else one trained now into ``out/transducer``."""
-    from facejax.app.transducer_train import train_into
-    from facejax.transducer.model import check_points, load_transducer
-
     if cfg.fit.transducer is not None:
         tr = load_transducer(cfg.fit.transducer)
         check_points(tr, obs)
@@ -251,11 +234,7 @@ def compare_into(out: Path, cfg, progress=None, settings: CompareSettings | None
     transducer (trained unless ``fit.transducer``), comparison.csv, comparison.md,
     comparison.png, summary.json. ``settings`` default: ``cfg.compare``'s. Returns the
     metrics."""
-    from facejax.app.transducer_train import build_observer
-    from facejax.atomic import write_json, write_text
-    from facejax.fit.frame import FitSettings
-
-    settings = cfg.compare.settings() if settings is None else settings
+    settings = CompareSettings.from_config(cfg.compare) if settings is None else settings
     t_all = time.perf_counter()
     timings = {}
     _, obs = build_observer(cfg, progress, description="compare")
@@ -292,8 +271,6 @@ def compare_into(out: Path, cfg, progress=None, settings: CompareSettings | None
             rows.append({**base, "method": method, **scores(o, u, ug, pg, uv),
                          "seconds_per_frame": sec, "converged": conv, "iterations": iters})
         if settings.samples > 0:
-            from facejax.transducer.data import generate_dataset
-
             ds = generate_dataset(o, dataclasses.replace(
                 gen, samples=settings.samples, views=1, iterations=40, tol=1e-6,
                 seed=gen.seed + 500))
@@ -411,12 +388,8 @@ def table_md(rows, metrics, cfg, settings) -> str:
 
 
 def plot(path, rows, settings, dpi: int = 130) -> None:
-    import matplotlib
+    plt = pyplot()
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from facejax.atomic import atomic_path
 
     conds = list(dict.fromkeys(r["condition"] for r in rows))
     methods = [m for m in ("truth", "transducer", "gradient", "hybrid", "transducer_many")
