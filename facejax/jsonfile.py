@@ -37,7 +37,7 @@ def parse_json(text: str, where: str):
         raise FacejaxError(f"{where}: the key {dup.key!r} appears twice in one JSON object; "
                            "each key may be given once") from None
     except (ValueError, RecursionError) as err:  # JSONDecodeError is a ValueError
-        raise FacejaxError(f"{where}: invalid JSON ({err})") from None
+        raise FacejaxError(f"{where} is not valid JSON ({err})") from None
 
 
 def read_json(path: str | Path):

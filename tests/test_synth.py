@@ -294,7 +294,7 @@ def test_failure_while_writing_leaves_no_folder(tmp_path, capsys, monkeypatch, s
     monkeypatch.setattr(S, "simulate_clip", lambda *a, **kw: synth.clip)
 
     def broken(folder, *a, **kw):
-        folder.mkdir(parents=True)
+        folder.mkdir(parents=True, exist_ok=True)
         (folder / "video.mp4").write_bytes(b"partial")
         raise FacejaxError("disk full (simulated)")
 

@@ -69,7 +69,7 @@ from facejax.config import (
     recording_reads,
     unread_keys,
 )
-from facejax.config.choices import COMMANDS
+from facejax.config.choices import CLIP_PX, COMMANDS, IMAGE_PX, MAX_FRAMES
 from facejax.errors import FacejaxError
 from facejax.face.build import MuscleParams, build_from_config
 from facejax.face.expressions import expression_timeline, load_timeline
@@ -364,6 +364,23 @@ def _timeline(cfg: Config, kind: str):
     return load_timeline(_path("experiment.timeline", e.timeline, "a timeline file", kind))
 
 
+def _built_rollout(cfg: Config, tl, progress, kind: str):
+    """``(built face, clip, timings)``: the config's face, and its rollout of ``tl``."""
+    nframe = round(cfg.video.duration * cfg.video.fps)
+    if nframe > MAX_FRAMES:
+        raise FacejaxError(f"video.duration: {cfg.video.duration:g} s at video.fps "
+                           f"{cfg.video.fps:g} is {nframe} frames; at most {MAX_FRAMES} are "
+                           f"simulated for the {kind} kind")
+    task = progress.add_task(f"{kind}: building face, lattice, muscles", total=1)
+    b = build_from_config(cfg)
+    timings = {"build_s": sum(b.times.values())}
+    progress.advance(task)
+    t = time.perf_counter()
+    clip = _rollout(b, tl, cfg, progress, kind)
+    timings["rollout_s"] = time.perf_counter() - t
+    return b, clip, timings
+
+
 def _rollout(b, tl, cfg: Config, progress, kind: str):
     """The rollout of ``tl`` with ``[integrator]``: its stepper, and its equilibrium options
     for the neutral start."""
@@ -454,18 +471,12 @@ def kind_simulate(cfg: Config, out: Path, progress) -> dict:
     if (cfg.output.video or cfg.output.contact_sheet) and cfg.camera.height != size:
         raise FacejaxError(f"camera.height: expected camera.width ({size}) for the simulate "
                            f"kind (square frames), got {cfg.camera.height}")
-    if (cfg.output.video or cfg.output.contact_sheet) and not 64 <= size <= 2048:
-        raise FacejaxError(f"camera.width: expected 64-2048 pixels for the simulate kind, got "
+    lo, hi = IMAGE_PX
+    if (cfg.output.video or cfg.output.contact_sheet) and not lo <= size <= hi:
+        raise FacejaxError(f"camera.width: expected {lo}-{hi} pixels for the simulate kind, got "
                            f"{size}")
-    timings = {}
-    task = progress.add_task("simulate: building face, lattice, muscles", total=1)
-    b = build_from_config(cfg)
+    b, clip, timings = _built_rollout(cfg, tl, progress, "simulate")
     spec = b.spec
-    timings["build_s"] = sum(b.times.values())
-    progress.advance(task)
-    t = time.perf_counter()
-    clip = _rollout(b, tl, cfg, progress, "simulate")
-    timings["rollout_s"] = time.perf_counter() - t
     fps = cfg.video.fps
     t = time.perf_counter()
     o, v = cfg.output, cfg.video
@@ -502,8 +513,9 @@ def kind_synth(cfg: Config, out: Path, progress) -> dict:
     tl = _timeline(cfg, "synth")
     v = cfg.video
     w, h = cfg.camera.width, cfg.camera.height
-    if not (64 <= w <= 4096 and 64 <= h <= 4096):
-        raise FacejaxError(f"camera.width, camera.height: expected 64-4096 pixels for the synth "
+    lo, hi = CLIP_PX
+    if not (lo <= w <= hi and lo <= h <= hi):
+        raise FacejaxError(f"camera.width, camera.height: expected {lo}-{hi} pixels for the synth "
                            f"kind, got {w} x {h}")
     if v.noise_sigma > MAX_NOISE:
         raise FacejaxError(f"video.noise_sigma: expected at most {MAX_NOISE} for the synth "
@@ -511,15 +523,8 @@ def kind_synth(cfg: Config, out: Path, progress) -> dict:
     if v.head_rotation_deg > 60:
         raise FacejaxError(f"video.head_rotation_deg: expected 0-60 degrees for the synth kind, "
                            f"got {v.head_rotation_deg:g}")
-    timings = {}
-    task = progress.add_task("synth: building face, lattice, muscles", total=1)
-    b = build_from_config(cfg)
+    b, clip, timings = _built_rollout(cfg, tl, progress, "synth")
     spec = b.spec
-    timings["build_s"] = sum(b.times.values())
-    progress.advance(task)
-    t = time.perf_counter()
-    clip = _rollout(b, tl, cfg, progress, "synth")
-    timings["rollout_s"] = time.perf_counter() - t
     seed = cfg.experiment.seed
     poses = head_motion(v.head_motion, v.head_rotation_deg, clip.times, seed, v.duration)
     if v.head_motion == "random" and v.head_translation_m > 0 and v.head_rotation_deg > 0:

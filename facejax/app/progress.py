@@ -31,11 +31,11 @@ INTERVAL_S = 10.0
 
 
 def progress(console: Console | None = None):
-    """A progress display for ``console`` (default: stderr): rich bars on a terminal,
-    :class:`LineProgress` otherwise."""
+    """A progress display: rich bars on ``console`` (default: stderr) when it is a terminal,
+    else :class:`LineProgress` lines on stderr."""
     console = console or Console(stderr=True)
     if not console.is_terminal:
-        return LineProgress(console.file)
+        return LineProgress(sys.stderr)  # diagnostics: stdout stays the command's output
     return Progress(SpinnerColumn(finished_text="[green]✓"), TextColumn("{task.description}"),
                     BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
                     console=console, transient=False)

@@ -19,6 +19,7 @@ COMPARE_CONDITIONS = ("in_distribution", "unseen_au_pairs", "other_face", "wide_
                       "more_noise")
 HEAD_MOTIONS = ("none", "nod", "shake", "turn", "random")
 IMAGE_PX = (64, 2048)  # side of a rendered frame, pixels
+CLIP_PX = (64, 4096)  # side of a synthetic clip's frame, pixels
 MAX_FRAMES = 10_000  # frames one simulate, synth or demo run may roll out
 MAX_NECK_STEPS = 200_000  # time steps of one neck simulation
 HESSIANS = ("assembled", "autodiff")  # the implicit solves' Newton matrix

@@ -21,9 +21,7 @@ from facejax.config.choices import (
     HEAD_MOTIONS,
     HESSIANS,
     INTEGRATORS,
-    MAX_FRAMES,
     MAX_LEVEL,
-    MAX_NECK_STEPS,
     MESH_FORMATS,
     MIN_LEVEL,
     NECK_CURVES,
@@ -212,9 +210,6 @@ class VideoConfig(Section):
             self._bad("fourcc", "a 4-character codec name")
         if round(self.duration * self.fps) < 1:
             self._bad("duration", f"at least one frame (>= {1 / self.fps:.3g} s at video.fps)")
-        if round(self.duration * self.fps) > MAX_FRAMES:
-            self._bad("duration", f"at most {MAX_FRAMES} frames (<= {MAX_FRAMES / self.fps:g} s "
-                                  "at video.fps)")
         if self.head_translation_m > 0 and self.head_motion != "random":
             self._bad("head_translation_m", "0 unless video.head_motion = 'random'")
 
@@ -366,11 +361,6 @@ class NeckConfig(Section):
     fps: int = _f(30, "video frame rate", Interval(1, 10**6))
     dynamic: bool = _f(True, "fit: refine through the dynamics")
     maxiter: int = _f(60, "fit: iterations of the dynamic refinement", Interval(0, 10**6))
-
-    def _check(self):
-        steps = round(self.duration / self.dt)
-        if steps > MAX_NECK_STEPS:
-            self._bad("duration", f"at most {MAX_NECK_STEPS} steps of neck.dt")
 
     def as_dict(self) -> dict:
         """The dict :func:`facejax.app.commands.neck.load_config` returns (``target`` a list or

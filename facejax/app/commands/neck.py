@@ -130,6 +130,7 @@ def simulate_into(folder: Path, cfg: dict, video: bool = True, stage=None) -> di
     """Simulate the neck of ``cfg`` (a :func:`load_config` dict) and write ``bodies.csv``,
     ``activations.csv``, ``neck.mp4`` (with ``video``) and ``summary.json`` into ``folder``
     (which must exist); returns the summary. ``stage(what)`` is called as each stage starts."""
+    _check_steps(cfg)
     stage = stage or (lambda what: None)
     folder = Path(folder)
     model = neck_from_config(cfg)

@@ -37,7 +37,7 @@ from facejax.app.commands.simulate import clip_summary, write_clip_tables
 from facejax.app.outputs import check_out, results_folder, versions, write_png
 from facejax.app.progress import progress
 from facejax.atomic import write_json
-from facejax.config.choices import HEAD_MOTIONS, MAX_FRAMES
+from facejax.config.choices import CLIP_PX, HEAD_MOTIONS, MAX_FRAMES
 from facejax.errors import FacejaxError
 from facejax.face.build import build
 from facejax.face.expressions import load_timeline
@@ -204,8 +204,9 @@ def _validate(args):
     """Every check that needs no simulation: (spec, timeline, fps, duration, light)."""
     spec = face_spec(args)
     w, h = args.size
-    if not (64 <= w <= 4096 and 64 <= h <= 4096):
-        raise FacejaxError(f"--size must be two integers W H in 64-4096 pixels, got {w} {h}")
+    lo, hi = CLIP_PX
+    if not (lo <= w <= hi and lo <= h <= hi):
+        raise FacejaxError(f"--size must be two integers W H in {lo}-{hi} pixels, got {w} {h}")
     if not 0.0 <= args.noise <= MAX_NOISE:
         raise FacejaxError(f"--noise must be a standard deviation in [0, {MAX_NOISE}] intensity "
                            f"units (e.g. 0.0196 for 5/255), got {args.noise:g}")
