@@ -19,6 +19,10 @@ from facejax.errors import FacejaxError
 
 log = logging.getLogger("facejax")
 
+# The temporaries this process is writing now: what an interrupted command removes before it
+# exits (facejax.app.cli), when it cannot unwind the code that is writing them.
+LIVE: set[Path] = set()
+
 
 def _temporary(path: Path, tag: str = "part") -> Path:
     return path.parent / f".{path.stem}.{os.getpid()}-{secrets.token_hex(3)}.{tag}{path.suffix}"
@@ -45,6 +49,13 @@ def remove_stale(path: Path) -> None:
             shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
 
 
+def remove_live() -> None:
+    """Remove every temporary this process is writing (:data:`LIVE`)."""
+    for p in list(LIVE):
+        _remove(p)
+        LIVE.discard(p)
+
+
 def _remove(p: Path) -> None:
     if p.is_dir() and not p.is_symlink():
         shutil.rmtree(p, ignore_errors=True)
@@ -65,6 +76,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise FacejaxError(f"{path} is a folder; expected a file name")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _temporary(path)
+    LIVE.add(tmp)
     try:
         yield tmp
         if tmp.is_dir():
@@ -72,6 +84,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         os.replace(tmp, path)
     finally:
         _remove(tmp)
+        LIVE.discard(tmp)
 
 
 @contextlib.contextmanager
@@ -85,6 +98,7 @@ def atomic_folder(path: str | os.PathLike) -> Iterator[Path]:
     remove_stale(path)
     tmp = _temporary(path)
     tmp.mkdir()
+    LIVE.add(tmp)
     old = None
     try:
         yield tmp
@@ -94,6 +108,7 @@ def atomic_folder(path: str | os.PathLike) -> Iterator[Path]:
         os.replace(tmp, path)
     finally:
         _remove(tmp)
+        LIVE.discard(tmp)
         if old is not None:
             _remove(old)
 

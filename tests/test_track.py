@@ -612,6 +612,8 @@ def test_track_command_bad_inputs(tmp_path, yaw_clip, capsys):
     blank.parent.mkdir()
     write_video(blank, np.full((3, 128, 128, 3), 90, np.uint8), 30.0)
     _one_line_error(["track", str(blank), "--out", out], capsys,
+                    r"video\.mp4: no face found in any of its frames")
+    _one_line_error(["track", str(blank), "--init", "haar", "--out", out], capsys,
                     r"video\.mp4: no face found in the first frame")
     _one_line_error(["track", str(blank), "--out", out, "--landmark-model",
                      str(tmp_path / "lbfmodel.yaml")], capsys,

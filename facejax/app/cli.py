@@ -24,6 +24,7 @@ import warnings
 
 from facejax import __version__
 from facejax.app.args import Parser
+from facejax.atomic import remove_live
 from facejax.errors import FacejaxError
 from facejax.xla_flags import set_xla_cpu_flags
 
@@ -102,9 +103,11 @@ def _exit_now(code: int) -> None:
 
 
 def main(argv: list[str] | None = None, exit_on_interrupt: bool = False) -> int:
-    """Run ``facejax ARGV``; the exit code. ``exit_on_interrupt``: after SIGINT or SIGTERM
-    exit the process at once (:func:`_exit_now`; the console script does), instead of
-    returning 128 + the signal number."""
+    """Run ``facejax ARGV``; the exit code. ``exit_on_interrupt`` (the console script): the
+    command runs in a worker thread, and SIGINT or SIGTERM remove its temporaries and exit the
+    process at once with 128 + the signal number, even while the worker is inside a long
+    compiled computation (a Python signal handler runs only between bytecodes); otherwise the
+    signal unwinds the command where it is and 128 + the signal number is returned."""
     _configure_jax()
     argv = sys.argv[1:] if argv is None else list(argv)
     logging.basicConfig(format="facejax: %(message)s", level=logging.WARNING)
@@ -118,16 +121,47 @@ def main(argv: list[str] | None = None, exit_on_interrupt: bool = False) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, _raise_interrupted)
     try:
-        return int(args.handler(args) or 0)
-    except FacejaxError as err:
-        print(f"facejax {args.command}: error: {err}", file=sys.stderr)
-        return 2
+        if exit_on_interrupt:
+            return _run_in_worker(args)
+        return _run(args)
     except (Interrupted, KeyboardInterrupt) as err:
         signum = err.signum if isinstance(err, Interrupted) else signal.SIGINT
         print(f"facejax {args.command}: interrupted", file=sys.stderr)
         if exit_on_interrupt:
+            remove_live()
             _exit_now(128 + int(signum))
         return 128 + int(signum)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _run_in_worker(args) -> int:
+    """:func:`_run` in a daemon thread; the main thread waits, ready for signals."""
+    result = {}
+
+    def work():
+        try:
+            result["code"] = _run(args)
+        except BaseException as err:  # handed to the main thread
+            result["error"] = err
+
+    worker = threading.Thread(target=work, name="facejax-command", daemon=True)
+    worker.start()
+    while worker.is_alive():
+        worker.join(0.2)
+    if "error" in result:
+        raise result["error"]
+    return result["code"]
+
+
+def _run(args) -> int:
+    """The command's handler with its errors turned into one line and an exit code."""
+    try:
+        return int(args.handler(args) or 0)
+    except FacejaxError as err:
+        print(f"facejax {args.command}: error: {err}", file=sys.stderr)
+        return 2
     except BrokenPipeError:  # output piped into `head` and closed early: not an error
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (silence the flush at exit)
         return 0
@@ -139,9 +173,6 @@ def main(argv: list[str] | None = None, exit_on_interrupt: bool = False) -> int:
               f"{str(err).splitlines()[0] if str(err) else ''} (the traceback is in {path}; "
               "FACEJAX_DEBUG=1 shows it here)", file=sys.stderr)
         return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def _save_traceback(command: str) -> str:

@@ -576,7 +576,8 @@ def kind_track(cfg: Config, out: Path, progress) -> dict:
         landmarks=t.landmarks_file if t.init == "file" else None, fov=cfg.camera.fov_deg,
         level=f.level if f.mesh is None else None, mesh=f.mesh, landmarks_3d=f.landmarks,
         units=f.units, skin_points=t.extra_points, window=t.window_size,
-        no_shape_prior=not t.shape_prior)
+        no_shape_prior=not t.shape_prior,
+        init=t.init if t.init in ("detector", "haar") else "auto")
     meta = track_into(out, opts, check_inputs(opts), progress,
                       settings=TrackerSettings.from_config(t))
     metrics = {k: v for k, v in meta["summary"].items() if k != "track_fps"}

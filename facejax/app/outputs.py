@@ -184,9 +184,10 @@ def write_png(path: Path, rgb) -> None:
         raise FacejaxError(f"cannot write {path}")
 
 
-def write_table(path: Path, header: list[str], times, rows) -> None:
-    """``frame,time,<header>`` CSV: one row per frame."""
+def write_table(path: Path, header: list[str], times, rows, frames=None) -> None:
+    """``frame,time,<header>`` CSV: one row per frame (numbered ``frames``, default 0, 1, ...)."""
+    frames = range(len(rows)) if frames is None else frames
     with open(path, "w") as fh:
         fh.write("frame,time," + ",".join(header) + "\n")
-        for k, (t, r) in enumerate(zip(times, rows, strict=True)):
+        for k, t, r in zip(frames, times, rows, strict=True):
             fh.write(f"{k},{t:.6f}," + ",".join(f"{x:.6g}" for x in r) + "\n")

@@ -32,10 +32,12 @@ default) or ``"zip"`` (the lists in step); each value is checked as its key woul
 Sections are frozen dataclasses (``cfg.fit.solver``) that validate themselves on construction,
 so ``dataclasses.replace(cfg.fit, solver="adam")`` fails the same way. ``facejax config show
 [FILE]`` prints the resolved config with these comments; ``facejax config validate FILE...``
-checks files. Builders turn sections into the library's objects (imported lazily, so this module
-never imports jax): ``cfg.tissue.params()``, ``cfg.integrator.integrator(fps)``,
-``cfg.integrator.equilibrium_solver()``, ``cfg.camera.camera()``, ``cfg.face.spec()``,
-``cfg.neck.as_dict()``.
+checks files. The schema imports no library module: each library object reads its own
+section (``TissueParams.from_config(cfg.tissue)``, ``FitSettings.from_config(cfg.fit)``,
+``EquilibriumSolver.from_config(cfg.integrator)``,
+``facejax.face.simulation.integrator_from_config``,
+``facejax.render.camera.camera_from_config``, ``facejax.face.build.build_from_config(cfg)``).
+The names every choice list offers live in :mod:`facejax.config.choices`.
 
 Reference (the output of ``facejax config show``; ``# key = <none>`` marks a key unset by
 default)::
@@ -120,7 +122,8 @@ default)::
 
     # Feature tracking from video: pyramidal Lucas-Kanade (facejax track).
     [tracking]
-    init = "auto"               # auto (camera.json beside the video), camera, facemark, file
+    # auto (camera.json beside the video, else detector), camera, detector, haar, facemark, file
+    init = "auto"
     window_size = 21            # template window side, odd px
     pyramid_levels = 3          # LK pyramid levels above the image
     max_iterations = 30         # LK iterations per level

@@ -27,5 +27,5 @@ NECK_CURVES = ("degroote", "mujoco")  # Hill curves of the neck muscles
 ACTIVATIONS = ("relu", "gelu", "tanh", "swish")  # the transducer's hidden activation
 SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")  # its learning rate
 SAMPLERS = ("mixed", "au", "uniform", "expressions")  # its training controls
-TRACKING_INITS = ("auto", "camera", "facemark", "file")
+TRACKING_INITS = ("auto", "camera", "detector", "haar", "facemark", "file")
 MESH_FORMATS = ("obj", "glb", "ply")

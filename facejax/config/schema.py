@@ -220,7 +220,8 @@ class TrackingConfig(Section):
 
     SECTION: ClassVar[str] = "tracking"
     init: Literal[TRACKING_INITS] = _f(
-        "auto", "auto (camera.json beside the video), camera, facemark, file")
+        "auto", "auto (camera.json beside the video, else detector), camera, detector, haar, "
+        "facemark, file")
     window_size: int = _f(21, "template window side, odd px", Interval(3, 255))
     pyramid_levels: int = _f(3, "LK pyramid levels above the image", Interval(0, 6))
     max_iterations: int = _f(30, "LK iterations per level", Interval(1, 1000))

@@ -31,6 +31,7 @@ from facejax.face.controls import CONTROL_NAMES
 from facejax.face.expressions import ACTION_UNITS, au_controls
 from facejax.fit.frame import FitSettings, FrameFit, fit_frames, reprojection_px
 from facejax.fit.io import Features, read_truth
+from facejax.fit.neutral import neutral_frames, neutral_offsets
 from facejax.fit.observe import (
     FIT_INDEX,
     NFIT,
@@ -38,17 +39,21 @@ from facejax.fit.observe import (
     equilibrium_q,
     make_observer,
     points_3d,
+    with_offsets,
     with_window,
 )
 from facejax.fit.sequence import SequenceFit, fit_sequence
 from facejax.fit.uncertainty import STD_LIMIT, FrameUncertainty, frame_std, identifiability
-from facejax.render.camera import Camera, intrinsics_from_fov
+from facejax.render.camera import Camera
 from facejax.tissue.lattice import TissueParams
 from facejax.transducer.model import Transducer, predict
 from facejax.vision.headpose import solve_head_pose
+from facejax.vision.points import nominal_camera
 
 FIT_LEVEL = 0  # the fit's default face level: the reduced model of level 0 is the fast path
 NOMINAL_FOV_DEG = 30.0  # the camera of features without one; the pose's depth fits the scale
+ACTIVATION_PRIOR = 0.5  # prior spread of an activation against a real person's feature noise
+NOISE_FLOOR_PX = 0.5  # the least feature noise a real person's tracked points are taken to have
 
 
 @dataclasses.dataclass
@@ -77,6 +82,7 @@ class ClipFit:
     feature_std: np.ndarray
     truth: tuple | None
     timings: dict
+    neutral: dict | None = None  # the neutral frames and identity offsets (fit.neutral)
 
     @property
     def nframe(self) -> int:
@@ -99,6 +105,8 @@ class ClipFit:
             "command": "facejax fit", "method": self.method, "mode": self.mode,
             "solver": self.settings.solver.name, "settings": self.settings.to_json(), "frames": n,
             "fps": feats.fps, "points": int(feats.uv.shape[1]), "face": self.face.spec,
+            "frame_index": [int(k) for k in feats.frame_index],
+            "frames_skipped": list(feats.frames_skipped),
             "reduced_rank": int(self.observer.basis.rank), "fitted_controls": NFIT,
             "window_average_sigma_px": (feats.window_sigma_px if self.observer.stencil
                                         is not None else None),
@@ -111,6 +119,7 @@ class ClipFit:
             "first_frame_s_including_compile": fit.compile_s,
             "feature_noise_px": float(np.median(self.uncertainty.sigma)),
             "unidentifiable": self.identifiability["unidentifiable"],
+            "neutral": self.neutral,
             "errors_vs_truth": (fit_errors(frame_u, truth, n, std=seen) if self.sequence is None
                                 else fit_errors(self.controls, truth, n, "excitation")),
             "timings_s": {k: round(v, 3) for k, v in self.timings.items()},
@@ -179,8 +188,7 @@ def features_camera(feats: Features) -> Camera:
     """The features' camera, or a nominal pinhole from their image size."""
     if feats.camera is not None:
         return feats.camera
-    fx, fy, cx, cy = intrinsics_from_fov(feats.width, feats.height, NOMINAL_FOV_DEG)
-    return Camera(fx, fy, cx, cy, np.eye(3), np.zeros(3), feats.width, feats.height)
+    return nominal_camera(feats.width, feats.height, NOMINAL_FOV_DEG)
 
 
 def fit_face_spec(feats: Features, face: dict | None = None) -> dict:
@@ -223,11 +231,49 @@ def transducer_frames(obs: Observer, u0, pose0, uv, conf) -> FrameFit:
                     seconds=np.full(n, (time.perf_counter() - t) / n))
 
 
+def noise_aware_priors(settings: FitSettings, noise_px: float, confidence) -> FitSettings:
+    """``settings`` with the activation priors at least those of a Gaussian prior of spread
+    :data:`ACTIVATION_PRIOR` against feature noise ``noise_px`` (floored at
+    :data:`NOISE_FLOOR_PX`): the cost is a mean over the points, so a control that moves the
+    points by less than their noise gains less than the prior costs. On rendered clips the
+    noise is small and the configured weights hold."""
+    sigma = max(float(noise_px), NOISE_FLOOR_PX)
+    points = max(float(np.median(np.sum(np.asarray(confidence) > 0, axis=1))), 1.0)
+    weight = sigma**2 / (points * ACTIVATION_PRIOR**2)
+    return dataclasses.replace(settings, l2_weight=max(settings.l2_weight, weight),
+                               sparsity_weight=max(settings.sparsity_weight, weight))
+
+
+def _personal_neutral(obs: Observer, feats: Features, pose0, neutral):
+    """The observer with the person's identity offsets, the head poses re-solved with them,
+    and the figures for the summary."""
+    index = feats.frame_index
+    if neutral == "auto":
+        rows = neutral_frames(obs, feats.uv, feats.confidence, feats.ids)
+    else:
+        hit = np.flatnonzero(index == int(neutral))
+        if not len(hit):
+            raise FacejaxError(f"--neutral-frame {neutral}: not a fitted frame (frames "
+                               f"{int(index[0])}-{int(index[-1])}, without "
+                               f"{list(feats.frames_skipped)})")
+        rows = hit
+    offsets, _, residual = neutral_offsets(obs, feats.uv[rows], feats.confidence[rows],
+                                           pose0[rows])
+    obs = with_offsets(obs, offsets)
+    pose0 = initial_poses(obs, feats.uv, feats.confidence, None)
+    size = np.linalg.norm(offsets, axis=1) * 1e3
+    return obs, pose0, {"frames": [int(index[r]) for r in rows],
+                        "chosen": "auto" if neutral == "auto" else "given",
+                        "offset_mm_median": round(float(np.median(size)), 3),
+                        "offset_mm_max": round(float(size.max()), 3),
+                        "residual_px": round(residual, 3)}
+
+
 def fit_clip(feats: Features, settings: FitSettings | None = None, method: str = "gradient",
              mode: str = "frame", transducer: Transducer | None = None,
              face: dict | None = None, max_frames: int | None = None,
              tissue: TissueParams | None = None, muscles: MuscleParams | None = None,
-             progress=None) -> ClipFit:
+             neutral: str | int = "auto", progress=None) -> ClipFit:
     """Fit a clip's features.
 
     Args:
@@ -239,6 +285,9 @@ def fit_clip(feats: Features, settings: FitSettings | None = None, method: str =
       max_frames: fit only the first frames.
       tissue, muscles: the face model's options (the defaults when None): give the ones a
         synthetic clip was made with, so that the fit's model is the clip's.
+      neutral: the person's identity offsets (:mod:`facejax.fit.neutral`) from the clip's
+        neutral frames: ``"auto"`` (for a real person's features: not for a synthetic clip of
+        the model's own face), ``"off"``, or the video frame number of the neutral frame.
       progress: a rich-``Progress``-like object for the stages (none when None).
     """
     settings = FitSettings() if settings is None else settings
@@ -255,7 +304,7 @@ def fit_clip(feats: Features, settings: FitSettings | None = None, method: str =
         raise FacejaxError("--max-frames must be at least 1")
     feats = dataclasses.replace(feats, uv=feats.uv[:n], confidence=feats.confidence[:n],
                                 head_pose=None if feats.head_pose is None
-                                else feats.head_pose[:n])
+                                else feats.head_pose[:n], frames=feats.frame_index[:n])
     uv, conf = feats.uv, feats.confidence
     t = time.perf_counter()
     b = build(fit_face_spec(feats, face), tissue, muscles)
@@ -271,6 +320,14 @@ def fit_clip(feats: Features, settings: FitSettings | None = None, method: str =
         pose0 = initial_poses(obs, uv, conf, pose0)
     if settings.window_average and feats.window_sigma_px:
         obs = with_window(obs, b.face.faces, pose0[0], feats.window_sigma_px)
+    neutral_info = None
+    if neutral != "off" and (neutral != "auto" or feats.real_person):
+        t = time.perf_counter()
+        obs, pose0, neutral_info = _personal_neutral(obs, feats, pose0, neutral)
+        settings = noise_aware_priors(settings, neutral_info["residual_px"], conf)
+        neutral_info["prior_weights"] = {"l2_weight": settings.l2_weight,
+                                         "sparsity_weight": settings.sparsity_weight}
+        timings["neutral_s"] = time.perf_counter() - t
     u0 = None
     if method in ("transducer", "hybrid"):
         t = time.perf_counter()
@@ -305,9 +362,11 @@ def fit_clip(feats: Features, settings: FitSettings | None = None, method: str =
     full_std[:, FIT_INDEX] = unc.std
     full_feature_std[:, FIT_INDEX] = unc.feature_std
     video = feats.video if feats.video is not None and feats.video.is_file() else None
-    truth = read_truth(feats.clip_folder or (video.parent if video else None), n)
+    truth = read_truth(feats.clip_folder or (video.parent if video else None),
+                       feats.frame_index)
     return ClipFit(features=feats, face=b, observer=obs, settings=settings, method=method,
+                   neutral=neutral_info,
                    mode=mode, frames=fit, sequence=seq, uncertainty=unc, identifiability=ident,
-                   times=np.arange(n) / feats.fps, frame_controls=frame_u,
+                   times=feats.frame_index / feats.fps, frame_controls=frame_u,
                    controls=frame_u if seq is None else scatter(seq.excitation, n),
                    std=full_std, feature_std=full_feature_std, truth=truth, timings=timings)

@@ -40,6 +40,21 @@ class Features:
     clip_folder: Path | None  # a synth clip folder (with truth/) when known
     video: Path | None = None  # the video the features came from, when known
     window_sigma_px: float | None = None  # the tracker's template window σ (facejax track)
+    # (nframe,) the video frame of each row (None: 0, 1, ...); frames without a face, or with
+    # fewer than MIN_POINTS confident points, have no row and are listed in frames_skipped.
+    frames: np.ndarray | None = None
+    frames_skipped: tuple[int, ...] = ()
+    init: str | None = None  # how the tracker placed the points (features.json init.method)
+
+    @property
+    def real_person(self) -> bool:
+        """Features of a face other than the model's own: not a synthetic clip's (a synth
+        folder's truth, or points placed through its known camera and model)."""
+        return self.clip_folder is None and self.init not in ("camera+model", "truth")
+    @property
+    def frame_index(self) -> np.ndarray:
+        """(nframe,) the video frame of each row."""
+        return np.arange(len(self.uv)) if self.frames is None else np.asarray(self.frames)
 
 
 def _json(path: Path) -> dict:
@@ -131,10 +146,16 @@ def read_features(path, face=None) -> Features:
         raise FacejaxError(f"{csv}: every frame has fewer than {MIN_POINTS} points with "
                            f"confidence >= {MIN_CONFIDENCE} (the most: {int(used.max())}); "
                            "nothing to fit")
+    nframe = len(uv)
+    if meta.get("frames"):
+        nframe = max(nframe, int(meta["frames"]))
+        pad = nframe - len(uv)
+        uv = np.concatenate([uv, np.zeros((pad, *uv.shape[1:]))])
+        conf = np.concatenate([conf, np.zeros((pad, conf.shape[1]))])
+        used = np.sum(conf > 0, axis=1)
     pose_path = folder / "head_pose.csv"
-    pose = io.read_head_pose_csv(pose_path) if pose_path.is_file() else None
-    if pose is not None and len(pose) != len(uv):
-        raise FacejaxError(f"{pose_path}: {len(pose)} frames, but {csv} has {len(uv)}")
+    pose = io.read_head_pose_csv(pose_path, nframe) if pose_path.is_file() else None
+    keep = np.flatnonzero(used >= MIN_POINTS)
     camera = None
     if "camera" in meta:
         camera = camera_from_json(meta["camera"], where=f"{meta_path}:camera")
@@ -150,11 +171,14 @@ def read_features(path, face=None) -> Features:
     if sigma is not None and not (isinstance(sigma, int | float) and sigma >= 0):
         raise FacejaxError(f"{meta_path}: tracker.sigma must be a non-negative number of "
                            f"pixels, got {sigma!r}")
-    return Features(uv=uv, confidence=conf, vertices=vertices, ids=np.asarray(keys),
-                    head_pose=pose, camera=camera, width=width, height=height,
+    return Features(uv=uv[keep], confidence=conf[keep], vertices=vertices,
+                    ids=np.asarray(keys), head_pose=None if pose is None else pose[keep],
+                    camera=camera, width=width, height=height,
                     fps=float(meta.get("fps", 30.0)), face=meta.get("face"), source=csv,
                     clip_folder=clip_folder, video=video,
-                    window_sigma_px=None if sigma is None else float(sigma))
+                    window_sigma_px=None if sigma is None else float(sigma),
+                    frames=keep, frames_skipped=tuple(int(k) for k in np.flatnonzero(
+                        used < MIN_POINTS)), init=(meta.get("init") or {}).get("method"))
 
 
 def check_camera(camera, width: int, height: int, where: str) -> None:
@@ -164,9 +188,10 @@ def check_camera(camera, width: int, height: int, where: str) -> None:
                            f"not match the features' {width}x{height}")
 
 
-def read_truth(folder: Path | None, nframe: int):
+def read_truth(folder: Path | None, frames):
     """(excitations (nframe, ncontrol), activations (nframe, nmuscle)) of a synth clip folder's
-    ``truth/``, or None."""
+    ``truth/`` at ``frames`` (the first ``frames`` when an int, else those frame numbers), or
+    None."""
     if folder is None:
         return None
     t = Path(folder) / "truth"
@@ -175,7 +200,9 @@ def read_truth(folder: Path | None, nframe: int):
 
     def table(p):
         a = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
-        return a[:nframe, 2:]
+        if isinstance(frames, int | np.integer):
+            return a[:frames, 2:]
+        return a[np.asarray(frames)[np.asarray(frames) < len(a)], 2:]
 
     act = t / "muscle_activation.csv"
     return table(t / "activations.csv"), (table(act) if act.is_file() else None)

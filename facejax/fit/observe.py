@@ -61,7 +61,8 @@ class Observer(eqx.Module):
     pose is folded in per frame); vertices (n,) int: the mesh vertex of every feature point;
     stencil: None (each point is its vertex) or ``(index (n, k), weight (n, k), offset (n, 3))``
     of :func:`facejax.fit.stencil.window_stencil`: each point is the tracker's window-weighted
-    average of the skin (see :func:`with_window`).
+    average of the skin (see :func:`with_window`). offset: None or (n, 3) m, face frame: the
+    person's identity offset of each point from the generic face (:mod:`facejax.fit.neutral`).
     """
 
     model: FaceModel
@@ -70,6 +71,7 @@ class Observer(eqx.Module):
     vertices: jax.Array
     solver: ReducedSolver = eqx.field(static=True, default=ReducedSolver())
     stencil: tuple[jax.Array, jax.Array, jax.Array] | None = None
+    offset: jax.Array | None = None
 
     @property
     def npoint(self) -> int:
@@ -134,9 +136,17 @@ def points_3d(obs: Observer, u: jax.Array, q: jax.Array) -> jax.Array:
 def feature_points(obs: Observer, skin_x: jax.Array) -> jax.Array:
     """(n, 3) m: the feature points of skin positions ``skin_x`` (nvert, 3)."""
     if obs.stencil is None:
-        return skin_x[obs.vertices]
-    index, weight, offset = obs.stencil
-    return jnp.einsum("nk,nkd->nd", weight, skin_x[index]) + offset
+        p = skin_x[obs.vertices]
+    else:
+        index, weight, offset = obs.stencil
+        p = jnp.einsum("nk,nkd->nd", weight, skin_x[index]) + offset
+    return p if obs.offset is None else p + obs.offset
+
+
+def with_offsets(obs: Observer, offsets) -> Observer:
+    """``obs`` whose feature points carry the identity ``offsets`` (n, 3) m."""
+    return eqx.tree_at(lambda o: o.offset, obs, jnp.asarray(offsets, obs.basis.origin.dtype),
+                       is_leaf=lambda x: x is None)
 
 
 def with_window(obs: Observer, faces, pose0, sigma_px: float) -> Observer:

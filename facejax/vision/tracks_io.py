@@ -139,7 +139,8 @@ def _landmark_key(text) -> int | str:
 
 
 def write_features_csv(path, uv, confidence, ids) -> None:
-    """Write ``frame,landmark,u,v,confidence`` rows atomically.
+    """Write ``frame,landmark,u,v,confidence`` rows atomically; a point without a position
+    (NaN: not placed, or a frame without a face) has no row.
 
     Args:
       uv: (T, n, 2) pixels. confidence: (T, n) in [0, 1]. ids: (n,) integer point ids.
@@ -151,6 +152,7 @@ def write_features_csv(path, uv, confidence, ids) -> None:
     frame = np.repeat(np.arange(T), n)
     lm = np.tile(ids, T)
     table = np.column_stack([frame, lm, uv.reshape(-1, 2), conf.reshape(-1)])
+    table = table[np.isfinite(table).all(1)]
     with atomic_path(path) as tmp:
         with open(tmp, "w") as fh:
             fh.write(",".join(FEATURES_HEADER) + "\n")
@@ -372,18 +374,21 @@ def read_correspondence(path, nvert: int | None = None) -> dict[str, int]:
 # ----------------------------------------------------------------------------- head_pose.csv
 
 
-def write_head_pose_csv(path, poses) -> None:
-    """Write (T, 6) ``rx,ry,rz,tx,ty,tz`` rows with a frame column (atomic)."""
+def write_head_pose_csv(path, poses, frames=None) -> None:
+    """Write (T, 6) ``rx,ry,rz,tx,ty,tz`` rows with a frame column (atomic): frame k for row k,
+    or the frame numbers ``frames`` (T,) when given (a clip's frames with a face)."""
     poses = np.asarray(poses, dtype=float).reshape(-1, 6)
+    frames = np.arange(len(poses)) if frames is None else np.asarray(frames, np.int64)
     with atomic_path(path) as tmp:
         with open(tmp, "w") as fh:
             fh.write(",".join(POSE_HEADER) + "\n")
-            for k, r in enumerate(poses):
+            for k, r in zip(frames, poses, strict=True):
                 fh.write(f"{k}," + ",".join(f"{x:.7g}" for x in r) + "\n")
 
 
-def read_head_pose_csv(path) -> np.ndarray:
-    """(T, 6) poses from ``frame,rx,ry,rz,tx,ty,tz`` (frames 0..T-1, each once; NaN allowed)."""
+def read_head_pose_csv(path, nframe: int | None = None) -> np.ndarray:
+    """(T, 6) poses from ``frame,rx,ry,rz,tx,ty,tz`` (each frame once; NaN allowed): T is
+    ``nframe``, else the last frame + 1; frames without a row are NaN."""
     p = _readable(path, "head pose file")
     header, body = _read_csv(p, "head pose file")
     if header[:7] != list(POSE_HEADER):
@@ -397,9 +402,14 @@ def read_head_pose_csv(path) -> np.ndarray:
             out[f] = [float(c) for c in cells[1:7]]
         except ValueError:
             raise FacejaxError(f"{p}: line {line}: pose values must be numbers") from None
-    if sorted(out) != list(range(len(out))):
-        raise FacejaxError(f"{p}: frames must be 0..T-1, each once")
-    return np.array([out[k] for k in range(len(out))], dtype=float).reshape(-1, 6)
+    if len(out) != len(body):
+        raise FacejaxError(f"{p}: each frame must have one row")
+    if not out or min(out) < 0:
+        raise FacejaxError(f"{p}: frames must be numbers >= 0 (and at least one row)")
+    T = max(out) + 1 if nframe is None else int(nframe)
+    if max(out) >= T:
+        raise FacejaxError(f"{p}: frame {max(out)} is beyond the {T} frames of the features")
+    return np.array([out.get(k, [np.nan] * 6) for k in range(T)], dtype=float).reshape(-1, 6)
 
 
 # ----------------------------------------------------------------------------- clip.json

@@ -17,6 +17,9 @@ out the onset of each of the six basic expressions (muscle-driven, implicit Eule
   gravity_sheet.png    frames of the gravity video
   face_final.obj/.glb  the final skin with its texture (the OBJ with .mtl and .png beside it)
   preview_*.png        shaded previews of the final skin (facejax.mesh.preview)
+  inverse/             a smile with hidden activations: clip/, tracking/, fit/ (not with --no-fit)
+  real/                a real person's video tracked and fitted (--video FILE, else the sample
+                       clip of ../shared/data/real/ when it is there): facejax fit's files
 
 The folder is written as :mod:`facejax.app.outputs` describes: complete or not at all, and an
 existing ``--out`` replaced only when it is an earlier demo's results (or with ``--force``).
@@ -44,7 +47,8 @@ from facejax.app.args import (
     out_path,
     positive_number,
 )
-from facejax.app.commands.fit import inverse_demo
+from facejax.app.commands.fit import fit_into, inverse_demo
+from facejax.app.commands.track import check_video
 from facejax.app.outputs import (
     check_out,
     compiled,
@@ -77,6 +81,8 @@ from facejax.render.scene import FaceRenderer, eye_meshes
 from facejax.vision.video import write_video
 
 DEFAULT_OUT = "results/demo"
+# A real person's clip the demo fits when the project's shared data is beside the checkout.
+SAMPLE_VIDEO = Path(__file__).resolve().parents[4] / "shared" / "data" / "real" / "single_face.mp4"
 # Named landmarks whose sag the demo reports (those the face has).
 SAG_LANDMARKS = (
     "pronasale", "subnasale", "labrale_superius", "stomion", "labrale_inferius", "cheilion_l",
@@ -174,6 +180,9 @@ def register(subparsers) -> None:
     d.add_argument("--no-fit", action="store_true",
                    help="skip the inverse demo (synthesize a smile with hidden truth, track "
                         "it, recover its activations by gradient fitting: inverse/)")
+    d.add_argument("--video", metavar="FILE",
+                   help="also track and fit this video of a real person (real/; default: "
+                        f"{SAMPLE_VIDEO.name} of ../shared/data/real/ when it is there)")
     d.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a facejax results folder")
     d.set_defaults(handler=cmd_demo)
@@ -216,6 +225,10 @@ def cmd_demo(args) -> int:
     if nframe > MAX_FRAMES:
         raise FacejaxError(f"--duration {args.duration:g} s at --fps {args.fps:g} is {nframe} "
                            f"frames; at most {MAX_FRAMES} are simulated")
+    video = Path(args.video) if args.video else (SAMPLE_VIDEO if SAMPLE_VIDEO.is_file()
+                                                    else None)
+    if video is not None:
+        check_video(video)
     out = Path(args.out)
     check_out(out, "demo", args.force)
     dt = 1.0 / args.fps
@@ -301,6 +314,14 @@ def cmd_demo(args) -> int:
                 summary["inverse"] = {k: inv[k] for k in (
                     "frames", "solver", "mean_residual_px", "seconds_per_frame",
                     "frames_not_converged", "errors_vs_truth")}
+            if video is not None:
+                t = time.perf_counter()
+                (tmp / "real").mkdir()
+                real = fit_into(tmp / "real", video, prog)
+                timings["real_s"] = time.perf_counter() - t
+                summary["real"] = {"video": str(video), **{k: real[k] for k in (
+                    "frames", "frames_skipped", "mean_residual_px", "seconds_per_frame",
+                    "frames_not_converged", "neutral")}}
             timings["total_s"] = time.perf_counter() - t_start
             summary["timings_s"] = {k: (None if v is None else round(v, 4))
                                     for k, v in timings.items()}
@@ -311,6 +332,11 @@ def cmd_demo(args) -> int:
             write_json(tmp / "config.json", config)  # last: marks the folder as a facejax result
             prog.update(task, total=1, completed=1)
     console.print(_summary_table(summary))
+    real = summary.get("real")
+    if real:
+        console.print(f"real video {Path(real['video']).name}: {real['frames']} frames fitted, "
+                      f"mean residual {real['mean_residual_px']:.2f} px, "
+                      f"{real['seconds_per_frame']:.2f} s per frame (real/overlay.mp4)")
     inv = summary.get("inverse")
     if inv:
         err = inv["errors_vs_truth"]

@@ -19,6 +19,9 @@ one), a ``facejax track`` results folder, or its ``features.csv``. Writes:
   residuals.png        reprojection residual and solver iterations per frame
   resynthesis.mp4      input | resynthesized face | input with tracked (red) and fitted (green)
                        points
+  landmarks2d_model.csv frame,landmark,u,v: the fitted model's points in the video's pixels
+                       (ids 0-67 the iBUG-68), every fitted frame
+  overlay.mp4          the video with the tracked (red) and the fitted model's (green) points
   retarget.mp4         with --retarget FACE: the recovered controls on another face, a generic
                        level (``--retarget 2``) or an imported mesh (``--retarget head.obj
                        --retarget-landmarks head.landmarks.json [--retarget-units cm]``),
@@ -29,8 +32,12 @@ one), a ``facejax track`` results folder, or its ``features.csv``. Writes:
   config.json          what was run (written last)
 
 A frame whose solve did not converge is flagged in summary.json (``converged``) and
-activations.csv keeps it; it is never dropped. The folder is built beside --out and renamed
-onto it when complete.
+activations.csv keeps it; it is never dropped. Frames without a face (``frames_without_face``
+of the tracker) are not fitted: the tables' ``frame`` column numbers the video's frames. For a
+real person's video the fit first finds the clip's neutral frames and the person's identity
+offsets (:mod:`facejax.fit.neutral`; ``--neutral-frame N``, ``--no-neutral``), so that the
+controls are the expression relative to the person's own neutral (``neutral`` in
+summary.json). The folder is built beside --out and renamed onto it when complete.
 """
 
 from __future__ import annotations
@@ -45,6 +52,7 @@ import numpy as np
 from facejax.app.args import (
     add_face_arguments,
     face_spec,
+    integer_arg,
     out_path,
     positive_integer,
     retarget_spec,
@@ -71,7 +79,7 @@ from facejax.face.simulation import static_poses
 from facejax.fit.clip import ClipFit, fit_clip
 from facejax.fit.frame import FitSettings
 from facejax.fit.io import Features, read_features
-from facejax.fit.observe import feature_points, project_points, skin
+from facejax.fit.observe import feature_points, points_3d, project_points, skin
 from facejax.fit.uncertainty import STD_LIMIT
 from facejax.plotting import pyplot
 from facejax.render.scene import FaceRenderer
@@ -108,6 +116,13 @@ def register(subparsers) -> None:
     add_face_arguments(p)
     p.add_argument("--max-frames", type=positive_integer("--max-frames"), default=None,
                    metavar="N", help="fit only the first N frames")
+    n = p.add_mutually_exclusive_group()
+    n.add_argument("--neutral-frame", type=integer_arg("--neutral-frame"), default=None,
+                   metavar="N", help="the video frame of the person's neutral face (default: "
+                                     "the frames of least non-rigid motion, for a real "
+                                     "person's video)")
+    n.add_argument("--no-neutral", action="store_true",
+                   help="fit the generic face as it is, without the person's identity offsets")
     p.add_argument("--retarget", default=None, metavar="FACE",
                    help="also resynthesize the recovered controls on another face "
                         "(retarget.mp4): a generic-face level 0-3, or an imported mesh file "
@@ -217,16 +232,19 @@ def _plot_residuals(path: Path, times, fit, dpi=130) -> None:
     plt.close(fig)
 
 
-def _input_frames(video: Path | None, n: int, w: int, h: int):
+def _input_frames(video: Path | None, index, w: int, h: int) -> list[np.ndarray]:
+    """The video's frames numbered ``index`` (a grey stand-in without the video)."""
     if video is None or not Path(video).is_file():
-        return [np.full((h, w, 3), 40, np.uint8)] * n
-
-    frames = []
-    for f in iter_video(video):
-        frames.append(f)
-        if len(frames) == n:
+        return [np.full((h, w, 3), 40, np.uint8)] * len(index)
+    wanted = {int(k): i for i, k in enumerate(index)}
+    frames = [None] * len(index)
+    for k, f in enumerate(iter_video(video)):
+        if k in wanted:
+            frames[wanted[k]] = f
+        if k >= max(wanted):
             break
-    return frames + [frames[-1]] * (n - len(frames))
+    last = next((f for f in reversed(frames) if f is not None), np.full((h, w, 3), 40, np.uint8))
+    return [last if f is None else f for f in frames]
 
 
 def write_resynthesis(path: Path, b, obs, fit, feats, frames, tick=None) -> None:
@@ -257,25 +275,70 @@ def write_resynthesis(path: Path, b, obs, fit, feats, frames, tick=None) -> None
     write_video(path, out, fps=feats.fps)
 
 
+def model_landmarks(fit: ClipFit) -> np.ndarray:
+    """(nframe, npoint, 2) px: every feature point of the fitted model, projected."""
+    obs, fr = fit.observer, fit.frames
+    dtype = obs.basis.origin.dtype
+    return np.stack([np.asarray(project_points(obs, jnp.asarray(fr.pose[k], dtype), points_3d(
+        obs, jnp.asarray(fr.u[k], dtype), jnp.asarray(fr.q[k], dtype))), np.float64)
+        for k in range(fit.nframe)])
+
+
+def write_model_landmarks(path: Path, frames, model_uv: np.ndarray) -> None:
+    """``frame,landmark,u,v``: the fitted model's points (the first 68: iBUG) in the video."""
+    with open(path, "w") as fh:
+        fh.write("frame,landmark,u,v\n")
+        for k, uv in zip(frames, model_uv, strict=True):
+            fh.writelines(f"{k},{i},{uv[i, 0]:.3f},{uv[i, 1]:.3f}\n" for i in range(len(uv)))
+
+
+def write_overlay(path: Path, frames, feats: Features, model_uv, residual_px, index,
+                  tick=None) -> None:
+    """The video with the tracked points (red) and the fitted model's points (green)."""
+    out = []
+    for k, frame in enumerate(frames):
+        img = np.ascontiguousarray(frame.copy())
+        for (a, c), conf in zip(feats.uv[k], feats.confidence[k], strict=True):
+            if conf > 0:
+                cv2.circle(img, (int(round(a)), int(round(c))), 3, (230, 40, 40), 1,
+                           cv2.LINE_AA)
+        for a, c in model_uv[k]:
+            if np.isfinite(a) and np.isfinite(c):
+                cv2.circle(img, (int(round(a)), int(round(c))), 2, (40, 230, 40), -1,
+                           cv2.LINE_AA)
+        cv2.putText(img, f"frame {int(index[k])}  residual {residual_px[k]:.2f} px  "
+                    "(red: tracked, green: fitted model)", (8, 18), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        out.append(img)
+        if tick is not None:
+            tick()
+    write_video(path, out, fps=feats.fps)
+
+
 def write_fit(folder: Path, fit: ClipFit, video: Path | None, prog, dpi: int = 130) -> None:
     """The fit's tables, plots and resynthesis.mp4 into ``folder``."""
-    times, n = fit.times, fit.nframe
-    write_table(folder / "activations.csv", list(CONTROL_NAMES), times, fit.controls)
-    write_table(folder / "activations_std.csv", list(CONTROL_NAMES), times, fit.std)
+    times, n, index = fit.times, fit.nframe, fit.features.frame_index
+    write_table(folder / "activations.csv", list(CONTROL_NAMES), times, fit.controls, index)
+    write_table(folder / "activations_std.csv", list(CONTROL_NAMES), times, fit.std, index)
     au_names, aus = fit.aus()
-    write_table(folder / "aus.csv", au_names, times, aus)
-    write_head_pose_csv(folder / "head_pose.csv", fit.frames.pose)
+    write_table(folder / "aus.csv", au_names, times, aus, index)
+    write_head_pose_csv(folder / "head_pose.csv", fit.frames.pose, index)
     write_json(folder / "identifiability.json", fit.identifiability)
     _plot_activations(folder / "activations.png", times, fit.controls, fit.std, fit.feature_std,
                       dpi)
     _plot_residuals(folder / "residuals.png", times, fit.frames, dpi)
     if fit.activation is not None:
-        write_table(folder / "muscle_activation.csv", list(CONTROL_NAMES), times, fit.activation)
+        write_table(folder / "muscle_activation.csv", list(CONTROL_NAMES), times, fit.activation,
+                    index)
     feats = fit.features
-    frames = _input_frames(video, n, feats.width, feats.height)
-    task = prog.add_task("writing resynthesis.mp4", total=n)
+    model_uv = model_landmarks(fit)
+    write_model_landmarks(folder / "landmarks2d_model.csv", index, model_uv)
+    frames = _input_frames(video, index, feats.width, feats.height)
+    task = prog.add_task("writing resynthesis.mp4 and overlay.mp4", total=2 * n)
     write_resynthesis(folder / "resynthesis.mp4", fit.face, fit.observer, fit.frames, feats,
                       frames, lambda: prog.advance(task))
+    write_overlay(folder / "overlay.mp4", frames, feats, model_uv, fit.frames.residual_px,
+                  index, lambda: prog.advance(task))
 
 
 def write_retarget(folder: Path, b, full_u: np.ndarray, fps: float, size: int,
@@ -307,7 +370,8 @@ def fit_into(folder: Path, inp: Path, prog, *, settings: FitSettings | None = No
              method: str = "gradient", mode: str = "frame", transducer=None,
              face: dict | None = None, max_frames: int | None = None,
              retarget: dict | None = None, feats: Features | None = None,
-             tissue: TissueParams | None = None, muscles: MuscleParams | None = None) -> dict:
+             tissue: TissueParams | None = None, muscles: MuscleParams | None = None,
+             neutral: str | int = "auto") -> dict:
     """Fit INPUT ``inp`` (or the already-read ``feats``) into ``folder`` as ``facejax fit``
     does; returns the summary. ``face``: the face spec to fit on (default: the tracker's);
     ``retarget``: a face spec to also resynthesize the controls on; ``tissue``, ``muscles``:
@@ -325,7 +389,7 @@ def fit_into(folder: Path, inp: Path, prog, *, settings: FitSettings | None = No
     elif feats.video is not None and feats.video.is_file():
         video = feats.video
     fit = fit_clip(feats, settings, method, mode, transducer, face=face, max_frames=max_frames,
-                   tissue=tissue, muscles=muscles, progress=prog)
+                   tissue=tissue, muscles=muscles, neutral=neutral, progress=prog)
     t = time.perf_counter()
     write_fit(folder, fit, video, prog)
     summary = fit.summary()
@@ -368,7 +432,9 @@ def cmd_fit(args) -> int:
     with progress() as prog, results_folder(out, "fit", args.force) as tmp:
         s = fit_into(tmp, inp, prog, settings=settings, method=method,
                      mode=args.mode or "frame", transducer=transducer, face=face,
-                     max_frames=args.max_frames, retarget=retarget)
+                     max_frames=args.max_frames, retarget=retarget,
+                     neutral="off" if args.no_neutral else (
+                         "auto" if args.neutral_frame is None else args.neutral_frame))
     err = s["errors_vs_truth"]
     msg = (f"fit {s['frames']} frames: mean residual {s['mean_residual_px']:.3f} px, "
            f"{s['seconds_per_frame']:.2f} s/frame, {len(s['frames_not_converged'])} not "

@@ -16,7 +16,10 @@ Initialisation (first that applies): ``--import-tracks`` (tracks from another to
 tracking), ``--landmarks`` (the 68 iBUG points of frame 0), ``--landmark-model`` (an OpenCV
 FacemarkLBF model fitted in the Haar face box), a known camera (``--camera``, or the
 ``camera.json`` beside the video: synthetic clips of ``facejax synth``, whose ``clip.json``
-lists the point vertices), else the model's mean shape in the Haar face box. Without a camera
+lists the point vertices), else the 68-point face detector (:mod:`facejax.vision.follow`: a
+real person's video; the detector runs on every frame, fused with optical flow, and the frames
+without a face are listed in ``features.json`` as ``frames_without_face`` and have no rows).
+``--init haar`` places the model's mean shape in the Haar face box instead. Without a camera
 file the camera is a nominal one (``--fov``), so head poses are relative to it.
 
 Points whose template match fails (mouth corners in a smile, inner lips, the jaw contour) are
@@ -52,14 +55,17 @@ from facejax.app.progress import NullProgress, progress
 from facejax.atomic import write_json
 from facejax.errors import FacejaxError
 from facejax.face.build import build, face_mesh, reduced_basis
+from facejax.fit.clip import FIT_LEVEL
 from facejax.plotting import pyplot
 from facejax.render.camera import camera_to_json
 from facejax.vision import init as VI
 from facejax.vision import points as P
 from facejax.vision import track as T
 from facejax.vision import tracks_io as io
+from facejax.vision.follow import follow_video
 from facejax.vision.headpose import track_head_pose
 from facejax.vision.imported import tracks_from_table
+from facejax.vision.landmarks68 import first_face
 from facejax.vision.shape import shape_model
 from facejax.vision.video import iter_video, probe_video, video_fps, write_video
 
@@ -103,13 +109,19 @@ def register(subparsers) -> None:
                         "--correspondence)")
     g.add_argument("--correspondence", metavar="FILE",
                    help='point -> vertex map for --import-tracks: JSON {"name": vertex}')
+    g.add_argument("--init", choices=("auto", "detector", "haar"), default="auto",
+                   help="without the options above: auto (the clip's camera.json when there "
+                        "is one, else detector), detector (the 68-point face detector on every "
+                        "frame, fused with optical flow: real video), haar (the model's mean "
+                        "shape in the Haar face box, then the template tracker)")
     g.add_argument("--fov", type=number_arg("--fov"), default=DEFAULT_FOV, metavar="DEG",
                    help="horizontal field of view of the nominal camera used without a camera "
                         f"file (default {DEFAULT_FOV:g})")
     f = p.add_argument_group("face model", "the generic face (--level) or an imported one "
                                            "(--mesh with --landmarks-3d)")
     f.add_argument("--level", type=int, metavar="N",
-                   help="Loop level of the generic face (default: clip.json's, else 1)")
+                   help="Loop level of the generic face (default: clip.json's, else "
+                        f"{FIT_LEVEL}, the level `facejax fit` fits on)")
     f.add_argument("--mesh", metavar="FILE", help="an imported face mesh; needs --landmarks-3d")
     f.add_argument("--landmarks-3d", metavar="FILE",
                    help="landmark JSON of --mesh: name or iBUG index -> vertex index")
@@ -148,6 +160,7 @@ class TrackOptions:
     skin_points: int = 80
     window: int = 21
     no_shape_prior: bool = False
+    init: str = "auto"
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> TrackOptions:
@@ -193,7 +206,7 @@ def _face_spec(args, clip) -> dict:
             return face_spec(argparse.Namespace(mesh=spec["mesh"], landmarks=spec.get(
                 "landmarks"), level=None, units=spec.get("units")))
     if args.mesh is None and level is None:
-        level = 1
+        level = FIT_LEVEL  # the face `facejax fit` fits on: one reduced basis for both
     ns = argparse.Namespace(mesh=args.mesh, landmarks=args.landmarks_3d, level=level,
                             units=args.units)
     return face_spec(ns)
@@ -232,10 +245,15 @@ def check_inputs(args: TrackOptions):
             _file(opt, v)
     if modes:
         mode = modes[0]
+    elif args.init == "haar" or args.init == "detector":
+        mode = args.init
     elif camera is not None:
         mode = "camera"
     else:
-        mode = "haar"
+        mode = "detector"
+    if mode == "detector" and first_face(iter_video(video)) is None:
+        raise FacejaxError(f"{video}: no face found in any of its frames (the 68-point "
+                           "detector looks for a frontal or turned face)")
     return video, clip, clip_path, camera, cam_source, _face_spec(args, clip), mode
 
 
@@ -331,6 +349,20 @@ def track_into(folder: Path, args: TrackOptions, inputs=None, prog=None, setting
     t = time.perf_counter()
     if mode == "--import-tracks":
         tracks = _import(args, face, w, h, fps, nframe)
+    elif mode == "detector":
+        prog.update(task, total=1, completed=1)
+        task = prog.add_task(f"tracking {len(lv)} points (68-point detector + flow)",
+                             total=nframe)
+
+        def every_frame():
+            yield frame0
+            yield from frames
+
+        tracks = follow_video(every_frame(), face, cam, lv, tracker_settings=settings,
+                              fps=fps, where=str(video),
+                              progress=lambda k: prog.update(task, completed=k + 1))
+        prog.update(task, total=tracks.nframe, completed=tracks.nframe)
+        timings["track_s"] = tracks.info["track_s"]
     else:
         if mode == "camera":
             pose0 = None if clip is None else clip.head_pose0
@@ -375,9 +407,13 @@ def track_into(folder: Path, args: TrackOptions, inputs=None, prog=None, setting
         tracks = dataclasses.replace(tracks, head_pose=poses, pose_rms=rms)
 
     summary = _summary(tracks, settings)
+    with_face = np.flatnonzero((tracks.confidence > 0).any(1))
+    without_face = [int(k) for k in np.flatnonzero(~(tracks.confidence > 0).any(1))]
+    if len(with_face) == 0:
+        raise FacejaxError(f"{video}: no face in any of its {tracks.nframe} frames")
     t = time.perf_counter()
     io.write_features_csv(tmp / "features.csv", tracks.uv, tracks.confidence, tracks.ids)
-    io.write_head_pose_csv(tmp / "head_pose.csv", tracks.head_pose)
+    io.write_head_pose_csv(tmp / "head_pose.csv", tracks.head_pose[with_face], with_face)
     _plot_confidence(tmp / "confidence.png", tracks, settings, video)
     task = prog.add_task("writing overlay.mp4", total=tracks.nframe)
     _write_overlay(tmp / "overlay.mp4", video, tracks, fps,
@@ -393,6 +429,7 @@ def track_into(folder: Path, args: TrackOptions, inputs=None, prog=None, setting
         "height": tracks.height,
         "fps": tracks.fps,
         "frames": tracks.nframe,
+        "frames_without_face": without_face,
         "points": tracks.npoint,
         "point_ids": [int(i) for i in tracks.ids],
         "landmark_vertices": [int(v) for v in tracks.vertices],
@@ -404,7 +441,8 @@ def track_into(folder: Path, args: TrackOptions, inputs=None, prog=None, setting
         "head_pose_convention": "x_world = R(r) x_face + t (facejax.render.camera."
                                 "head_pose_transform), r axis-angle rad, t m",
         "face": spec,
-        "shape_prior": None if mode == "--import-tracks" or args.no_shape_prior else
+        "shape_prior": None if mode in ("--import-tracks", "detector") or args.no_shape_prior
+        else
         {"model": {"level": 0} if "level" in spec else spec,
          "about": "points whose match fails are predicted from the face model's shape space "
                   "fitted to the tracked points (facejax.vision.shape)"},
